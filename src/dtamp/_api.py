@@ -1,0 +1,46 @@
+"""The Python entry points: solve a scene, continue a solve."""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+
+import numpy as np
+
+from dtamp._plan import Result
+from dtamp._scene import Scene
+from dtamp._solver import ProgressFn, StopFn, gauss_newton
+from dtamp._transcription import Problem, TermBuilder, build_problem, initial_guess
+
+
+def solve(
+    scene: Scene,
+    *,
+    extra_terms: Sequence[TermBuilder] = (),
+    initial: np.ndarray | None = None,
+    progress: ProgressFn | None = None,
+    should_stop: StopFn | None = None,
+    problem: Problem | None = None,
+) -> Result:
+    """Transcribe and solve a scene.
+
+    Args:
+        scene: A scene from :func:`dtamp.load_scene` (or built in code).
+        extra_terms: Additional term builders (your own cost terms or
+            constraints), see :func:`dtamp.register_term`.
+        initial: Initial iterate (e.g. ``previous.x`` to continue a solve);
+            defaults to the initialization of section V.
+        progress: Called with an :class:`IterationRecord` after every iteration.
+        should_stop: Polled every iteration; returning a string stops the solve.
+        problem: A problem already built for this scene (reuses its compiled
+            kernels across solves of the same scene, e.g. in a sweep).
+
+    Returns:
+        The :class:`Result`; check ``result.converged`` before using the plan.
+    """
+    if problem is None:
+        problem = build_problem(scene, extra_terms)
+    x0 = initial_guess(problem) if initial is None else np.asarray(initial, dtype=float)
+    if x0.shape != (problem.size,):
+        raise ValueError(f"initial iterate has {x0.shape} entries, the problem has {problem.size} variables")
+    x, report = gauss_newton(problem, x0, scene.solver, scene.penalty, progress=progress, should_stop=should_stop)
+    return Result(scene, problem, x, report)

@@ -1,0 +1,292 @@
+"""Plans: discrete events from the association weights, and result.json.
+
+The weights w_ij are piecewise constant on segments. Robot i *holds* object j
+on a segment when w_ij >= 0.5. Following the holders of each object segment by
+segment gives the events: nobody -> i is a ``pick`` by i at the start of the
+segment, i -> nobody a ``place``, i -> i' (possibly through a segment where
+both hold it, the weights sharing the object) a ``handover``. An object still
+held on the last segment is placed at T. The file format is documented in
+``docs/result-format.md``.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import os
+import tempfile
+from pathlib import Path
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from dtamp import _hermite
+from dtamp._rotations import matrix_to_pose_np
+from dtamp._scene import Scene
+from dtamp._solver import SolveReport
+from dtamp._transcription import Problem
+from dtamp.terms._common import object_matrix
+from dtamp.terms.grasp import grasp_in_object_np
+
+__all__ = ["Event", "Result", "extract_events", "write_json_atomic"]
+
+SCHEMA = "dtamp.result/1"
+#: Samples per segment written to result.json.
+SAMPLES_PER_SEGMENT = 20
+HOLD_THRESHOLD = 0.5
+EE_LINK = "dtamp_ee"
+
+
+@dataclasses.dataclass(frozen=True)
+class Event:
+    """One discrete action of the plan."""
+
+    type: str  # "pick" | "place" | "handover"
+    t: float
+    object: str
+    robot: str | None = None
+    source: str | None = None  # handover: from
+    target: str | None = None  # handover: to
+
+    def to_dict(self) -> dict[str, Any]:
+        """The result.json form."""
+        out: dict[str, Any] = {"type": self.type, "t": self.t, "object": self.object}
+        if self.type == "handover":
+            out["from"], out["to"] = self.source, self.target
+        else:
+            out["robot"] = self.robot
+        return out
+
+    def describe(self) -> str:
+        """One timeline line."""
+        if self.type == "handover":
+            return f"t = {self.t:6.2f} s  handover  {self.object}: {self.source} -> {self.target}"
+        return f"t = {self.t:6.2f} s  {self.type:<8}  {self.object} by {self.robot}"
+
+
+def extract_events(
+    weights: np.ndarray, horizon: float, robots: list[str], objects: list[str], threshold: float = HOLD_THRESHOLD
+) -> list[Event]:
+    """Events from segment weights ``[robots, objects, segments]``."""
+    _, n_objects, n_segments = weights.shape
+    h = horizon / n_segments
+    events: list[Event] = []
+    for j in range(n_objects):
+        holder: int | None = None
+        for k in range(n_segments):
+            holding = [i for i in np.argsort(-weights[:, j, k]) if weights[i, j, k] >= threshold]
+            t = k * h
+            if holder is not None and holder in holding:
+                continue
+            if not holding:
+                if holder is not None:
+                    events.append(Event("place", t, objects[j], robot=robots[holder]))
+                holder = None
+                continue
+            new = int(holding[0])
+            if holder is None:
+                events.append(Event("pick", t, objects[j], robot=robots[new]))
+            else:
+                events.append(Event("handover", t, objects[j], source=robots[holder], target=robots[new]))
+            holder = new
+        if holder is not None:
+            events.append(Event("place", horizon, objects[j], robot=robots[holder]))
+    events.sort(key=lambda e: (e.t, e.object))
+    return events
+
+
+def write_json_atomic(path: Path, data: Any) -> None:
+    """Write JSON through a temporary file and a rename (never half a file)."""
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix="." + path.name, suffix=".tmp")
+    try:
+        with os.fdopen(fd, "w") as handle:
+            json.dump(data, handle, indent=1, allow_nan=False)
+            handle.write("\n")
+        os.replace(tmp, path)
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)
+        raise
+
+
+def _finite_or_none(values: np.ndarray) -> list[float | None]:
+    return [float(v) if np.isfinite(v) else None for v in values]
+
+
+class Result:
+    """A solved (or failed) plan: the iterate, the solver report, the events.
+
+    Attributes:
+        scene: The scene that was solved.
+        problem: Its transcription.
+        x: The final iterate.
+        report: What the solver did.
+        events: The discrete plan.
+    """
+
+    def __init__(self, scene: Scene, problem: Problem, x: np.ndarray, report: SolveReport):
+        self.scene, self.problem, self.x, self.report = scene, problem, np.asarray(x), report
+        layout = problem.layout
+        self.segment_weights = self.x[layout.weight]
+        self.events = extract_events(
+            self.segment_weights,
+            scene.horizon,
+            [r.name for r in scene.robots],
+            [o.name for o in scene.objects],
+        )
+
+    @property
+    def converged(self) -> bool:
+        """Whether the solve converged with every constraint within tolerance."""
+        return self.report.converged
+
+    @property
+    def handovers(self) -> list[Event]:
+        """The handover events."""
+        return [e for e in self.events if e.type == "handover"]
+
+    def sample_times(self) -> np.ndarray:
+        """The K sample times of result.json (20 per segment, both ends)."""
+        return np.linspace(0.0, self.scene.horizon, SAMPLES_PER_SEGMENT * self.scene.segments + 1)
+
+    def joint_trajectory(self, robot: int, times: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Joint positions, velocities, accelerations of a robot at ``times``."""
+        layout = self.problem.layout
+        return _hermite.sample(self.x[layout.joint[robot]], self.x[layout.joint_rate[robot]], times, self.scene.horizon)
+
+    def object_trajectory(self, obj: int, times: np.ndarray) -> np.ndarray:
+        """Object poses [K, 7] at ``times``."""
+        layout = self.problem.layout
+        poses, _, _ = _hermite.sample(
+            self.x[layout.pose[obj]], self.x[layout.pose_rate[obj]], times, self.scene.horizon
+        )
+        mats = np.asarray(jax.vmap(object_matrix)(jnp.asarray(poses)))
+        return matrix_to_pose_np(mats)
+
+    def weights_at(self, times: np.ndarray) -> np.ndarray:
+        """w_ij at ``times`` [robots, objects, K] (right-continuous, last segment at T)."""
+        h = self.scene.horizon / self.scene.segments
+        seg = np.clip(np.floor(times / h + 1e-9).astype(int), 0, self.scene.segments - 1)
+        return self.segment_weights[:, :, seg]
+
+    def timeline(self) -> str:
+        """The plan as text, one event per line."""
+        if not self.events:
+            return "(no events: no object is picked up)"
+        return "\n".join(e.describe() for e in self.events)
+
+    def summary(self) -> str:
+        """Status line of the solve."""
+        rep = self.report
+        state = "converged" if rep.converged else f"NOT converged ({rep.status})"
+        return (
+            f"{state}: {rep.iterations} iterations, largest violation {rep.largest_violation:.2e}, "
+            f"objective {rep.objective:.4g}, compile {rep.compile_s:.2f} s, solve {rep.solve_s:.2f} s"
+        )
+
+    def to_dict(self, urdf_paths: dict[str, str] | None = None) -> dict[str, Any]:
+        """The result.json document (``urdf`` fields as given in ``urdf_paths``)."""
+        scene, layout = self.scene, self.problem.layout
+        times = self.sample_times()
+        robots = []
+        for i, robot in enumerate(scene.robots):
+            q, _, _ = self.joint_trajectory(i, times)
+            mount = jnp.asarray(robot.mount.matrix())
+            ee = np.asarray(jax.vmap(lambda v, model=robot.model: model.forward_kinematics(v, mount))(jnp.asarray(q)))
+            robots.append(
+                {
+                    "name": robot.name,
+                    "model": robot.model.name,
+                    "urdf": (urdf_paths or {}).get(robot.name),
+                    "joint_names": list(robot.model.joint_names),
+                    "q": q.tolist(),
+                    "ee_link": EE_LINK,
+                    "ee_pose": matrix_to_pose_np(ee).tolist(),
+                    "limits": {
+                        "lower": _finite_or_none(robot.model.lower),
+                        "upper": _finite_or_none(robot.model.upper),
+                    },
+                    "mount": matrix_to_pose_np(robot.mount.matrix()).tolist(),
+                }
+            )
+        objects = [
+            {
+                "name": obj.name,
+                "size": obj.size.tolist(),
+                "start": matrix_to_pose_np(obj.start.matrix()).tolist(),
+                "goal": matrix_to_pose_np(obj.goal.matrix()).tolist(),
+                "pose": self.object_trajectory(j, times).tolist(),
+            }
+            for j, obj in enumerate(scene.objects)
+        ]
+        weights_k = self.weights_at(times)
+        weights, grasps = {}, {}
+        for i, robot in enumerate(scene.robots):
+            for j, obj in enumerate(scene.objects):
+                key = f"{robot.name}/{obj.name}"
+                weights[key] = weights_k[i, j].tolist()
+                delta, theta = float(self.x[layout.delta[i, j]]), float(self.x[layout.theta[i, j]])
+                object_in_ee = np.linalg.inv(grasp_in_object_np(delta, theta, obj))
+                grasps[key] = {"delta": delta, "theta": theta, "object_in_ee": matrix_to_pose_np(object_in_ee).tolist()}
+        rep = self.report
+        return {
+            "schema": SCHEMA,
+            "scene": scene.name,
+            "horizon": scene.horizon,
+            "nodes": scene.nodes,
+            "t": times.tolist(),
+            "robots": robots,
+            "objects": objects,
+            "surfaces": [
+                {
+                    "name": s.name,
+                    "height": s.height,
+                    "center": None if s.center is None else s.center.tolist(),
+                    "extent": None if s.extent is None else s.extent.tolist(),
+                }
+                for s in scene.surfaces
+            ],
+            "weights": weights,
+            "segment_weights": {
+                f"{r.name}/{o.name}": self.segment_weights[i, j].tolist()
+                for i, r in enumerate(scene.robots)
+                for j, o in enumerate(scene.objects)
+            },
+            "grasps": grasps,
+            "events": [e.to_dict() for e in self.events],
+            "converged": rep.converged,
+            "valid": rep.converged,
+            "solver": {
+                "variables": rep.variables,
+                "residual_rows": rep.residual_rows,
+                "iterations": rep.iterations,
+                "converged": rep.converged,
+                "status": rep.status,
+                "compile_s": rep.compile_s,
+                "solve_s": rep.solve_s,
+                "objective": rep.objective,
+                "cost": rep.cost,
+                "max_violation": rep.max_violation,
+                "tolerance": scene.solver.violation_tolerance,
+                "penalty": list(rep.penalty),
+                "backend": rep.backend,
+                "history": [dataclasses.asdict(h) for h in rep.history],
+            },
+            "violations": [] if rep.converged else self.problem.violation_details(self.x)[:50],
+            "variables": {"x": self.x.tolist()},
+        }
+
+    def save(self, out_dir: str | Path) -> Path:
+        """Write ``out_dir/result.json`` and one URDF per robot; returns the JSON path."""
+        out = Path(out_dir)
+        out.mkdir(parents=True, exist_ok=True)
+        urdf_paths = {}
+        for robot in self.scene.robots:
+            relative = f"robots/{robot.name}.urdf"
+            robot.model.write_urdf(out / relative, robot.mount.matrix(), EE_LINK)
+            urdf_paths[robot.name] = relative
+        path = out / "result.json"
+        write_json_atomic(path, self.to_dict(urdf_paths))
+        return path

@@ -1,0 +1,485 @@
+"""Scene files: YAML validated into typed, frozen objects.
+
+Every check reports the file, the field path (``objects[1].goal.position``)
+and the reason through :class:`SceneError`; nothing here compiles or solves.
+The format is documented in ``docs/scene-format.md``.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import difflib
+import math
+from importlib import resources
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import yaml
+
+from dtamp._robot import RobotModel, RobotModelError, builtin_robot_models, load_robot_model, offset_matrix
+from dtamp._rotations import quat_to_matrix_np, rpy_to_matrix_np
+
+__all__ = [
+    "ObjectSpec",
+    "Pose",
+    "RobotSpec",
+    "Scene",
+    "SceneError",
+    "SolverSettings",
+    "SurfaceSpec",
+    "demo_scene_path",
+    "load_scene",
+    "parse_scene",
+]
+
+
+class SceneError(ValueError):
+    """A scene file is invalid.
+
+    Attributes:
+        file: The scene file (or ``<string>``).
+        field: Dotted path of the offending field, e.g. ``objects[1].size``.
+        reason: What is wrong, and what was expected.
+    """
+
+    def __init__(self, file: str, field: str, reason: str):
+        self.file, self.field, self.reason = file, field, reason
+        where = f"{file}: {field}" if field else file
+        super().__init__(f"{where}: {reason}")
+
+
+@dataclasses.dataclass(frozen=True, eq=False)
+class Pose:
+    """A rigid pose: position and 3x3 rotation matrix."""
+
+    position: np.ndarray
+    rotation: np.ndarray
+
+    def matrix(self) -> np.ndarray:
+        """The 4x4 homogeneous transform."""
+        out = np.eye(4)
+        out[:3, :3] = self.rotation
+        out[:3, 3] = self.position
+        return out
+
+
+@dataclasses.dataclass(frozen=True, eq=False)
+class RobotSpec:
+    """A robot in the scene: its model, where it stands, where it starts."""
+
+    name: str
+    model: RobotModel
+    mount: Pose
+    rest: np.ndarray
+
+
+@dataclasses.dataclass(frozen=True, eq=False)
+class ObjectSpec:
+    """A movable cuboid with its start and goal poses."""
+
+    name: str
+    size: np.ndarray
+    start: Pose
+    goal: Pose
+
+    @property
+    def long_axis(self) -> int:
+        """Index of the longest local axis (the grasp slides along it)."""
+        return int(np.argmax(self.size))
+
+
+@dataclasses.dataclass(frozen=True, eq=False)
+class SurfaceSpec:
+    """A horizontal resting surface: the floor (unbounded) or a table top."""
+
+    name: str
+    height: float
+    center: np.ndarray | None  # xy centre; None for an unbounded plane
+    extent: np.ndarray | None  # xy size; None for an unbounded plane
+
+    @property
+    def bounded(self) -> bool:
+        """Whether the surface has a rectangular footprint."""
+        return self.extent is not None
+
+
+@dataclasses.dataclass(frozen=True)
+class ObjectiveWeights:
+    """beta1..beta3 of the paper's objective, plus optional object terms."""
+
+    joint_velocity: float = 1e-2
+    joint_acceleration: float = 1e-3
+    ee_velocity: float = 1e-2
+    object_acceleration: float = 0.0
+
+
+@dataclasses.dataclass(frozen=True)
+class PenaltySettings:
+    """Penalty weights: quadratic for equalities, cubic for inequalities.
+
+    When the solve converges with a violation above tolerance the weights are
+    multiplied by ``growth`` (up to ``max``) and the solve continues.
+    """
+
+    equality: float = 1e3
+    inequality: float = 1e3
+    growth: float = 10.0
+    max: float = 1e7
+
+
+@dataclasses.dataclass(frozen=True)
+class SolverSettings:
+    """Gauss-Newton settings and the initialization."""
+
+    max_iterations: int = 300
+    step_tolerance: float = 1e-6
+    violation_tolerance: float = 1e-3
+    cost_tolerance: float = 1e-4
+    initial_damping: float = 1e-4
+    initial_weight: float = 0.5
+    object_init: str = "linear"  # or "hold_then_goal"
+    fix_robot_start: bool = True
+
+
+@dataclasses.dataclass(frozen=True, eq=False)
+class Scene:
+    """A validated scene, ready for transcription."""
+
+    name: str
+    source: str
+    horizon: float
+    nodes: int
+    robots: tuple[RobotSpec, ...]
+    objects: tuple[ObjectSpec, ...]
+    surfaces: tuple[SurfaceSpec, ...]
+    objective: ObjectiveWeights
+    penalty: PenaltySettings
+    solver: SolverSettings
+    evaluation_points: int = 3
+
+    @property
+    def segments(self) -> int:
+        """Number of spline segments, N - 1."""
+        return self.nodes - 1
+
+    def replace(self, **changes: Any) -> Scene:
+        """A copy with some fields changed (e.g. ``solver=...``)."""
+        return dataclasses.replace(self, **changes)
+
+
+# ---------------------------------------------------------------------------
+# Validation helpers: each takes the node, its field path and the file name.
+
+
+class _Reader:
+    def __init__(self, file: str, base_dir: Path):
+        self.file = file
+        self.base_dir = base_dir
+
+    def fail(self, field: str, reason: str) -> SceneError:
+        return SceneError(self.file, field, reason)
+
+    def mapping(self, node: Any, field: str, allowed: set[str], required: set[str] = frozenset()) -> dict:
+        if not isinstance(node, dict):
+            raise self.fail(field, f"expected a mapping, got {_describe(node)}")
+        for key in node:
+            if not isinstance(key, str):
+                raise self.fail(field, f"keys must be strings, got {key!r}")
+            if key not in allowed:
+                close = difflib.get_close_matches(key, sorted(allowed), n=1)
+                hint = f"; did you mean '{close[0]}'?" if close else f"; valid keys: {', '.join(sorted(allowed))}"
+                raise self.fail(_join(field, key), f"unknown key{hint}")
+        for key in sorted(required):
+            if key not in node:
+                raise self.fail(_join(field, key), "missing required field")
+        return node
+
+    def number(self, node: Any, field: str, positive: bool = False, minimum: float | None = None) -> float:
+        if isinstance(node, bool) or not isinstance(node, int | float):
+            raise self.fail(field, f"expected a number, got {_describe(node)}")
+        value = float(node)
+        if not math.isfinite(value):
+            raise self.fail(field, f"must be finite, got {value}")
+        if positive and value <= 0:
+            raise self.fail(field, f"must be > 0, got {value:g}")
+        if minimum is not None and value < minimum:
+            raise self.fail(field, f"must be >= {minimum:g}, got {value:g}")
+        return value
+
+    def integer(self, node: Any, field: str, minimum: int) -> int:
+        if isinstance(node, bool) or not isinstance(node, int):
+            raise self.fail(field, f"expected an integer, got {_describe(node)}")
+        if node < minimum:
+            raise self.fail(field, f"must be >= {minimum}, got {node}")
+        return int(node)
+
+    def string(self, node: Any, field: str) -> str:
+        if not isinstance(node, str) or not node.strip():
+            raise self.fail(field, f"expected a non-empty string, got {_describe(node)}")
+        return node
+
+    def boolean(self, node: Any, field: str) -> bool:
+        if not isinstance(node, bool):
+            raise self.fail(field, f"expected true or false, got {_describe(node)}")
+        return node
+
+    def vector(self, node: Any, field: str, length: int, positive: bool = False) -> np.ndarray:
+        if not isinstance(node, list | tuple):
+            raise self.fail(field, f"expected a list of {length} numbers, got {_describe(node)}")
+        if len(node) != length:
+            raise self.fail(field, f"expected {length} numbers, got {len(node)}")
+        return np.array([self.number(v, f"{field}[{k}]", positive=positive) for k, v in enumerate(node)])
+
+    def pose(self, node: Any, field: str) -> Pose:
+        node = self.mapping(node, field, {"position", "rpy", "quaternion"}, {"position"})
+        position = self.vector(node["position"], _join(field, "position"), 3)
+        if "rpy" in node and "quaternion" in node:
+            raise self.fail(field, "give either 'rpy' or 'quaternion', not both")
+        if "quaternion" in node:
+            quat = self.vector(node["quaternion"], _join(field, "quaternion"), 4)
+            norm = float(np.linalg.norm(quat))
+            if abs(norm - 1.0) > 1e-3:
+                raise self.fail(
+                    _join(field, "quaternion"), f"must be a unit quaternion [w, x, y, z], its norm is {norm:.6g}"
+                )
+            rotation = quat_to_matrix_np(quat / norm)
+        elif "rpy" in node:
+            rotation = rpy_to_matrix_np(self.vector(node["rpy"], _join(field, "rpy"), 3))
+        else:
+            rotation = np.eye(3)
+        return Pose(position=position, rotation=rotation)
+
+
+def _join(field: str, key: str) -> str:
+    return f"{field}.{key}" if field else key
+
+
+def _describe(node: Any) -> str:
+    if node is None:
+        return "nothing (null)"
+    text = repr(node)
+    if len(text) > 40:
+        text = text[:37] + "..."
+    return f"{type(node).__name__} {text}"
+
+
+def _unique_names(reader: _Reader, items: list[Any], field: str) -> None:
+    seen: dict[str, int] = {}
+    for k, item in enumerate(items):
+        if item.name in seen:
+            raise reader.fail(f"{field}[{k}].name", f"duplicate name '{item.name}' (also {field}[{seen[item.name]}])")
+        seen[item.name] = k
+
+
+def _read_robot(reader: _Reader, node: Any, field: str) -> RobotSpec:
+    node = reader.mapping(
+        node, field, {"name", "model", "urdf", "flange_link", "ee_offset", "mount", "rest"}, {"name", "mount"}
+    )
+    name = reader.string(node["name"], _join(field, "name"))
+    if ("model" in node) == ("urdf" in node):
+        raise reader.fail(field, "give exactly one of 'model' (a built-in robot) or 'urdf' (a file)")
+    if "model" in node:
+        model_name = reader.string(node["model"], _join(field, "model"))
+        known = builtin_robot_models()
+        if model_name not in known:
+            close = difflib.get_close_matches(model_name, sorted(known), n=1)
+            hint = f"; did you mean '{close[0]}'?" if close else ""
+            raise reader.fail(
+                _join(field, "model"),
+                f"unknown robot model '{model_name}' (built in: {', '.join(sorted(known))}){hint}",
+            )
+        for key in ("flange_link", "ee_offset"):
+            if key in node:
+                raise reader.fail(_join(field, key), "only allowed with 'urdf'; built-in models define their gripper")
+        try:
+            model = known[model_name]()
+        except RobotModelError as exc:
+            raise reader.fail(_join(field, "model"), str(exc)) from None
+    else:
+        urdf_field = _join(field, "urdf")
+        urdf = Path(reader.string(node["urdf"], urdf_field)).expanduser()
+        if not urdf.is_absolute():
+            urdf = reader.base_dir / urdf
+        if not urdf.is_file():
+            raise reader.fail(urdf_field, f"URDF file not found: {urdf}")
+        if "flange_link" not in node:
+            raise reader.fail(_join(field, "flange_link"), "missing required field (the link the gripper is on)")
+        flange = reader.string(node["flange_link"], _join(field, "flange_link"))
+        offset = np.eye(4)
+        if "ee_offset" in node:
+            off_field = _join(field, "ee_offset")
+            off = reader.mapping(node["ee_offset"], off_field, {"xyz", "rpy"})
+            xyz = reader.vector(off.get("xyz", [0, 0, 0]), _join(off_field, "xyz"), 3)
+            rpy = reader.vector(off.get("rpy", [0, 0, 0]), _join(off_field, "rpy"), 3)
+            offset = offset_matrix(tuple(xyz), tuple(rpy))
+        try:
+            model = load_robot_model(urdf, flange_link=flange, ee_offset=offset)
+        except RobotModelError as exc:
+            raise reader.fail(urdf_field, str(exc)) from None
+    mount = reader.pose(node["mount"], _join(field, "mount"))
+    if "rest" in node:
+        rest_field = _join(field, "rest")
+        rest = reader.vector(node["rest"], rest_field, model.dof)
+        for k, (value, lo, hi) in enumerate(zip(rest, model.lower, model.upper, strict=True)):
+            if not lo <= value <= hi:
+                raise reader.fail(
+                    f"{rest_field}[{k}]",
+                    f"{value:g} is outside the limits [{lo:g}, {hi:g}] of joint '{model.joint_names[k]}'",
+                )
+    else:
+        rest = model.default_rest.copy()
+    return RobotSpec(name=name, model=model, mount=mount, rest=rest)
+
+
+def _read_object(reader: _Reader, node: Any, field: str) -> ObjectSpec:
+    node = reader.mapping(node, field, {"name", "size", "start", "goal"}, {"name", "size", "start", "goal"})
+    return ObjectSpec(
+        name=reader.string(node["name"], _join(field, "name")),
+        size=reader.vector(node["size"], _join(field, "size"), 3, positive=True),
+        start=reader.pose(node["start"], _join(field, "start")),
+        goal=reader.pose(node["goal"], _join(field, "goal")),
+    )
+
+
+def _read_surface(reader: _Reader, node: Any, field: str) -> SurfaceSpec:
+    node = reader.mapping(node, field, {"name", "height", "center", "extent"}, {"name", "height"})
+    if ("center" in node) != ("extent" in node):
+        raise reader.fail(field, "a bounded surface needs both 'center' and 'extent'; omit both for an unbounded floor")
+    center = reader.vector(node["center"], _join(field, "center"), 2) if "center" in node else None
+    extent = reader.vector(node["extent"], _join(field, "extent"), 2, positive=True) if "extent" in node else None
+    return SurfaceSpec(
+        name=reader.string(node["name"], _join(field, "name")),
+        height=reader.number(node["height"], _join(field, "height")),
+        center=center,
+        extent=extent,
+    )
+
+
+def _read_dataclass(reader: _Reader, node: Any, field: str, cls: type) -> Any:
+    defaults = cls()
+    allowed = {f.name for f in dataclasses.fields(cls)}
+    node = reader.mapping(node, field, allowed)
+    values = {}
+    for key, value in node.items():
+        default = getattr(defaults, key)
+        sub = _join(field, key)
+        if isinstance(default, bool):
+            values[key] = reader.boolean(value, sub)
+        elif isinstance(default, int):
+            values[key] = reader.integer(value, sub, minimum=1)
+        elif isinstance(default, float):
+            values[key] = reader.number(value, sub, minimum=0.0)
+        else:
+            values[key] = reader.string(value, sub)
+    result = cls(**values)
+    if cls is SolverSettings and result.object_init not in ("hold_then_goal", "linear"):
+        raise reader.fail(_join(field, "object_init"), "must be 'hold_then_goal' or 'linear'")
+    if cls is SolverSettings and not 0.0 <= result.initial_weight <= 1.0:
+        raise reader.fail(_join(field, "initial_weight"), "must be within [0, 1]")
+    if cls is PenaltySettings and (result.equality <= 0 or result.inequality <= 0 or result.growth < 1):
+        raise reader.fail(field, "penalty weights must be > 0 and growth >= 1")
+    return result
+
+
+_TOP_KEYS = {"name", "horizon", "nodes", "robots", "objects", "surfaces", "objective", "penalty", "solver"}
+
+
+def parse_scene(document: Any, file: str = "<string>", base_dir: Path | None = None) -> Scene:
+    """Validate a parsed YAML document into a :class:`Scene`.
+
+    Args:
+        document: The YAML document (nested dicts and lists).
+        file: Name used in error messages.
+        base_dir: Folder relative URDF paths are resolved against.
+
+    Raises:
+        SceneError: The document is invalid.
+    """
+    reader = _Reader(file, base_dir or Path.cwd())
+    doc = reader.mapping(document, "", _TOP_KEYS, {"horizon", "nodes", "robots", "objects"})
+    horizon = reader.number(doc["horizon"], "horizon", positive=True)
+    nodes = reader.integer(doc["nodes"], "nodes", minimum=2)
+    if not isinstance(doc["robots"], list) or not doc["robots"]:
+        raise reader.fail("robots", "expected a non-empty list of robots")
+    if not isinstance(doc["objects"], list) or not doc["objects"]:
+        raise reader.fail("objects", "expected a non-empty list of objects")
+    robots = [_read_robot(reader, r, f"robots[{k}]") for k, r in enumerate(doc["robots"])]
+    objects = [_read_object(reader, o, f"objects[{k}]") for k, o in enumerate(doc["objects"])]
+    surfaces_node = doc.get("surfaces", [{"name": "floor", "height": 0.0}])
+    if not isinstance(surfaces_node, list) or not surfaces_node:
+        raise reader.fail("surfaces", "expected a non-empty list of surfaces")
+    surfaces = [_read_surface(reader, s, f"surfaces[{k}]") for k, s in enumerate(surfaces_node)]
+    _unique_names(reader, robots, "robots")
+    _unique_names(reader, objects, "objects")
+    _unique_names(reader, surfaces, "surfaces")
+    if sum(1 for s in surfaces if not s.bounded) > 1:
+        raise reader.fail("surfaces", "at most one unbounded surface (the floor) is allowed")
+    name = reader.string(doc["name"], "name") if "name" in doc else Path(file).stem
+    scene = Scene(
+        name=name,
+        source=file,
+        horizon=horizon,
+        nodes=nodes,
+        robots=tuple(robots),
+        objects=tuple(objects),
+        surfaces=tuple(surfaces),
+        objective=_read_dataclass(reader, doc.get("objective", {}), "objective", ObjectiveWeights),
+        penalty=_read_dataclass(reader, doc.get("penalty", {}), "penalty", PenaltySettings),
+        solver=_read_dataclass(reader, doc.get("solver", {}), "solver", SolverSettings),
+    )
+    _check_resting_poses(reader, scene)
+    return scene
+
+
+def _check_resting_poses(reader: _Reader, scene: Scene) -> None:
+    """Start and goal must rest on a surface with a face down (tolerance 1 mm)."""
+    from dtamp._geometry import resting_face, surface_height_np
+
+    for k, obj in enumerate(scene.objects):
+        for which in ("start", "goal"):
+            pose: Pose = getattr(obj, which)
+            field = f"objects[{k}].{which}"
+            face = resting_face(pose.rotation)
+            if face is None:
+                raise reader.fail(
+                    _join(field, "rpy"), "the object must rest with a face down (rotate by multiples of 90 degrees)"
+                )
+            axis, _sign = face
+            height = surface_height_np(scene.surfaces, pose.position[:2])
+            expected = height + 0.5 * obj.size[axis]
+            if abs(pose.position[2] - expected) > 1e-3:
+                raise reader.fail(
+                    _join(field, "position"),
+                    f"z = {pose.position[2]:.4g} does not rest on the surface below (expected z = {expected:.4g}: "
+                    f"surface at {height:.4g} plus half the object's height {0.5 * obj.size[axis]:.4g})",
+                )
+
+
+def load_scene(path: str | Path) -> Scene:
+    """Load and validate a scene file.
+
+    Args:
+        path: A YAML scene file.
+
+    Raises:
+        SceneError: The file is missing, not YAML, or invalid.
+    """
+    path = Path(path)
+    file = str(path)
+    try:
+        text = path.read_text()
+    except OSError as exc:
+        raise SceneError(file, "", f"cannot read the file ({exc.strerror or exc})") from None
+    try:
+        document = yaml.safe_load(text)
+    except yaml.YAMLError as exc:
+        mark = getattr(exc, "problem_mark", None)
+        where = f" at line {mark.line + 1}, column {mark.column + 1}" if mark else ""
+        raise SceneError(file, "", f"not valid YAML{where}: {getattr(exc, 'problem', exc)}") from None
+    return parse_scene(document, file=file, base_dir=path.resolve().parent)
+
+
+def demo_scene_path() -> Path:
+    """The embedded default scene (two UR5s that must hand a block over)."""
+    return Path(str(resources.files("dtamp") / "scenes" / "demo.yaml"))

@@ -1,0 +1,267 @@
+"""Penalty Gauss-Newton with a sparse Cholesky factorization.
+
+Equalities enter the least-squares cost with a quadratic penalty, inequalities
+with a cubic one (section IV-F). Each iteration solves
+``(J^T J + lambda I) dx = -J^T r`` with a Cholesky factor whose pattern is
+analysed once and refactored every iteration (CHOLMOD through scikit-sparse;
+cholespy is the fallback when scikit-sparse is not installed, and then the
+analysis is redone with each factorization). A backtracking line search on
+the penalized cost means no step ever increases it, and a rejected or
+non-finite step raises the damping instead of moving. When the iterate is
+stationary for the current penalty weights but a constraint is still above
+tolerance, the weights grow by ``penalty.growth`` (up to ``penalty.max``).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import time
+from collections.abc import Callable
+from typing import Any
+
+import numpy as np
+import scipy.sparse
+
+from dtamp._scene import PenaltySettings, SolverSettings
+from dtamp._transcription import Problem
+
+__all__ = ["IterationRecord", "SolveReport", "SparseCholesky", "gauss_newton"]
+
+_ARMIJO = 1e-4
+_MIN_STEP_FRACTION = 1.0 / 64.0
+_MAX_DAMPING = 1e10
+
+
+class SparseCholesky:
+    """Cholesky of a symmetric matrix with a fixed CSC pattern.
+
+    ``backend`` is ``"cholmod"`` (scikit-sparse: symbolic analysis once,
+    numeric refactorization each call) or ``"cholespy"``.
+    """
+
+    def __init__(self, indptr: np.ndarray, rows: np.ndarray, size: int, backend: str | None = None):
+        self.indptr, self.rows, self.size = indptr, rows, size
+        self._factor: Any = None
+        if backend is None:
+            try:
+                import sksparse.cholmod  # noqa: F401
+
+                backend = "cholmod"
+            except ImportError:
+                backend = "cholespy"
+        self.backend = backend
+
+    def solve(self, data: np.ndarray, rhs: np.ndarray) -> np.ndarray:
+        """Factor the matrix with values ``data`` and solve for ``rhs``.
+
+        Raises:
+            np.linalg.LinAlgError: The matrix is not positive definite.
+        """
+        if self.backend == "cholmod":
+            from sksparse.cholmod import CholmodNotPositiveDefiniteError, analyze
+
+            matrix = scipy.sparse.csc_matrix((data, self.rows, self.indptr), shape=(self.size, self.size))
+            try:
+                if self._factor is None:
+                    self._factor = analyze(matrix)
+                self._factor.cholesky_inplace(matrix)
+            except CholmodNotPositiveDefiniteError as exc:
+                raise np.linalg.LinAlgError(str(exc)) from None
+            return np.asarray(self._factor(rhs))
+        from cholespy import CholeskySolverD, MatrixType
+
+        try:
+            solver = CholeskySolverD(
+                self.size, self.indptr.astype(np.int32), self.rows.astype(np.int32), data, MatrixType.CSC
+            )
+        except ValueError as exc:
+            raise np.linalg.LinAlgError(str(exc)) from None
+        out = np.zeros_like(rhs)
+        solver.solve(np.ascontiguousarray(rhs), out)
+        if not np.all(np.isfinite(out)):
+            raise np.linalg.LinAlgError("non-finite solution")
+        return out
+
+
+@dataclasses.dataclass
+class IterationRecord:
+    """One accepted (or rejected) Gauss-Newton iteration."""
+
+    iteration: int
+    cost: float
+    objective: float
+    max_violation: float
+    step: float
+    damping: float
+    penalty: float
+
+
+@dataclasses.dataclass
+class SolveReport:
+    """What happened during a solve (serialised into result.json)."""
+
+    variables: int
+    residual_rows: int
+    iterations: int
+    converged: bool
+    status: str
+    compile_s: float
+    solve_s: float
+    objective: float
+    cost: float
+    max_violation: dict[str, float]
+    penalty: tuple[float, float]
+    history: list[IterationRecord]
+    backend: str
+
+    @property
+    def largest_violation(self) -> float:
+        """The largest violation over all constraint families."""
+        return max(self.max_violation.values(), default=0.0)
+
+
+ProgressFn = Callable[[IterationRecord], None]
+StopFn = Callable[[], str | None]
+
+
+def gauss_newton(
+    problem: Problem,
+    x0: np.ndarray,
+    settings: SolverSettings,
+    penalty: PenaltySettings,
+    progress: ProgressFn | None = None,
+    should_stop: StopFn | None = None,
+    frozen: np.ndarray | None = None,
+    backend: str | None = None,
+) -> tuple[np.ndarray, SolveReport]:
+    """Minimize the penalized least-squares cost of ``problem`` from ``x0``.
+
+    Args:
+        problem: The transcribed problem.
+        x0: Initial iterate.
+        settings: Iteration limits and tolerances.
+        penalty: Initial penalty weights and their growth.
+        progress: Called after every iteration.
+        should_stop: Polled every iteration; a returned string ends the solve
+            with that status (used for interrupts and time limits).
+        frozen: Boolean mask of variables kept at their value in ``x0``.
+        backend: Sparse Cholesky backend (default: the best available).
+
+    Returns:
+        The final iterate and the report.
+    """
+    x = np.array(x0, dtype=float)
+    mu = np.array([penalty.equality, penalty.inequality], dtype=float)
+    mu_max = penalty.max
+    chol = SparseCholesky(problem.hessian_indptr, problem.hessian_rows, problem.size, backend)
+    free = np.ones(problem.size, dtype=bool) if frozen is None else ~np.asarray(frozen, dtype=bool)
+    # Frozen variables: a unit diagonal and no gradient keep them in place.
+    frozen_diag = (~free)[np.arange(problem.size)]
+
+    start = time.perf_counter()
+    cost, grad, hess, violations = problem.linearize(x, tuple(mu))
+    problem.cost(x, tuple(mu))
+    compile_s = time.perf_counter() - start
+    solve_start = time.perf_counter()
+
+    damping = settings.initial_damping
+    history: list[IterationRecord] = []
+    status = "max_iterations"
+    converged = False
+    if not np.isfinite(cost):
+        status = "non_finite_initial"
+    iteration = 0
+    failures = 0
+    while np.isfinite(cost) and iteration < settings.max_iterations:
+        stop_reason = should_stop() if should_stop else None
+        if stop_reason:
+            status = stop_reason
+            break
+        grad_free = np.where(free, grad, 0.0)
+        data = hess.copy()
+        data[problem.diagonal_positions] += damping + np.where(frozen_diag, 1.0, 0.0)
+        try:
+            step = -chol.solve(data, grad_free)
+        except np.linalg.LinAlgError:
+            damping *= 10.0
+            failures += 1
+            if damping > _MAX_DAMPING or failures > 20:
+                status = "factorization_failed"
+                break
+            continue
+        step = np.where(free, step, 0.0)
+        slope = 2.0 * float(grad_free @ step)
+        alpha, accepted = 1.0, False
+        while alpha >= _MIN_STEP_FRACTION:
+            trial = x + alpha * step
+            trial_cost, _ = problem.cost(trial, tuple(mu))
+            if np.isfinite(trial_cost) and trial_cost <= cost + _ARMIJO * alpha * slope:
+                accepted = True
+                break
+            alpha *= 0.5
+        if not accepted:
+            damping *= 10.0
+            failures += 1
+            if damping > _MAX_DAMPING or failures > 30:
+                stationary = True
+            else:
+                continue
+        else:
+            failures = 0
+            iteration += 1
+            x = trial
+            previous = cost
+            cost, grad, hess, violations = problem.linearize(x, tuple(mu))
+            damping = max(damping / 3.0, 1e-12) if alpha == 1.0 else min(damping * 2.0, _MAX_DAMPING)
+            step_norm = float(np.max(np.abs(alpha * step)))
+            largest = max(violations.values(), default=0.0)
+            record = IterationRecord(
+                iteration=iteration,
+                cost=cost,
+                objective=problem.cost(x, tuple(mu))[1],
+                max_violation=largest,
+                step=step_norm,
+                damping=damping,
+                penalty=float(mu[0]),
+            )
+            history.append(record)
+            if progress:
+                progress(record)
+            stationary = step_norm < settings.step_tolerance or (previous - cost) <= settings.cost_tolerance * max(
+                1.0, cost
+            )
+        if stationary:
+            largest = max(violations.values(), default=0.0)
+            if largest <= settings.violation_tolerance:
+                converged, status = True, "converged"
+                break
+            if mu[0] >= mu_max:
+                status = "constraints_not_satisfied"
+                break
+            mu = np.minimum(mu * penalty.growth, mu_max)
+            damping = max(damping, settings.initial_damping)
+            failures = 0
+            cost, grad, hess, violations = problem.linearize(x, tuple(mu))
+
+    largest = max(violations.values(), default=0.0)
+    if status == "max_iterations" and largest <= settings.violation_tolerance and history:
+        # Ran out of iterations while feasible: usable, but say so.
+        status = "max_iterations_feasible"
+    solve_s = time.perf_counter() - solve_start
+    objective = problem.cost(x, tuple(mu))[1]
+    report = SolveReport(
+        variables=problem.size,
+        residual_rows=problem.rows,
+        iterations=iteration,
+        converged=converged,
+        status=status,
+        compile_s=compile_s,
+        solve_s=solve_s,
+        objective=objective,
+        cost=cost,
+        max_violation=violations,
+        penalty=(float(mu[0]), float(mu[1])),
+        history=history,
+        backend=chol.backend,
+    )
+    return x, report

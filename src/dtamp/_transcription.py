@@ -1,0 +1,435 @@
+"""Transcription of formulation (5) into a sparse nonlinear least-squares problem.
+
+Variables (section IV-F): per robot, joint values and joint velocities at the
+N nodes of a cubic Hermite spline; per object, the 6-D pose (position and
+rotation vector) and its time derivative at the nodes plus the resting weights
+r_dj on the N-1 segments; per robot-object pair, the association weights w_ij
+on the segments and the grasp parameters delta_ij, theta_ij.
+
+Residuals come in *families* (:class:`ResidualFamily`): one small function of
+a handful of gathered variables, vmapped over its instances. The Jacobian of a
+family is ``vmap(jacrev(residual))``; the Gauss-Newton matrix J^T J is built
+per instance and scattered into a sparsity pattern computed once.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from collections.abc import Callable, Sequence
+from typing import Any, Literal
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from dtamp._geometry import RESTING_ORIENTATIONS, resting_index, surface_height_params
+from dtamp._robot import RobotModel
+from dtamp._rotations import matrix_to_rotvec_np
+from dtamp._scene import Scene
+
+__all__ = [
+    "CONSTRAINT_POINTS",
+    "Layout",
+    "Problem",
+    "ResidualFamily",
+    "RobotGroup",
+    "TranscriptionContext",
+    "build_problem",
+    "register_term",
+    "registered_terms",
+]
+
+Kind = Literal["equality", "inequality", "objective"]
+
+#: Normalized times at which position and velocity constraints are evaluated
+#: on every segment: both ends and the midpoint (section IV-F).
+CONSTRAINT_POINTS = np.array([0.0, 0.5, 1.0])
+#: 3-point Gauss-Legendre rule on [0, 1]: integrates the squared velocity and
+#: acceleration of a cubic exactly.
+QUADRATURE_POINTS = 0.5 + 0.5 * np.array([-np.sqrt(0.6), 0.0, np.sqrt(0.6)])
+QUADRATURE_WEIGHTS = np.array([5.0, 8.0, 5.0]) / 18.0
+
+
+@dataclasses.dataclass(frozen=True, eq=False)
+class ResidualFamily:
+    """Residuals of one kind, evaluated by one function over many instances.
+
+    Attributes:
+        name: Family name, used in reports (``position``, ``joint_limits``...).
+        kind: ``equality`` (quadratic penalty on the value), ``inequality``
+            (value must be >= 0; cubic penalty on the violation) or
+            ``objective`` (least-squares cost term).
+        residual: ``residual(local, params) -> [m]``; ``local`` is the vector
+            of gathered variables, ``params`` one instance of ``params``.
+        indices: [I, L] variable indices gathered for each instance.
+        params: Pytree of arrays with leading dimension I.
+        weight: Multiplies the squared residual (the beta of objective terms;
+            a relative scale for constraints).
+        subjects: Per instance, what it concerns (``"ur5_a/block"``).
+        times: Per instance, the time (s) it is evaluated at.
+    """
+
+    name: str
+    kind: Kind
+    residual: Callable[[jax.Array, Any], jax.Array]
+    indices: np.ndarray
+    params: Any
+    weight: float = 1.0
+    subjects: tuple[str, ...] = ()
+    times: np.ndarray | None = None
+
+    @property
+    def instances(self) -> int:
+        """Number of instances I."""
+        return int(self.indices.shape[0])
+
+
+@dataclasses.dataclass(frozen=True, eq=False)
+class RobotGroup:
+    """Robots sharing one kinematic chain, so one vmapped FK serves them all."""
+
+    model: RobotModel
+    robots: tuple[int, ...]
+
+    @property
+    def dof(self) -> int:
+        """Joints per robot."""
+        return self.model.dof
+
+
+class Layout:
+    """Where every variable lives in the flat vector x."""
+
+    def __init__(self, scene: Scene):
+        n_nodes, n_seg = scene.nodes, scene.segments
+        counter = 0
+
+        def take(*shape: int) -> np.ndarray:
+            nonlocal counter
+            size = int(np.prod(shape))
+            out = np.arange(counter, counter + size).reshape(shape)
+            counter += size
+            return out
+
+        self.joint = [take(n_nodes, r.model.dof) for r in scene.robots]
+        self.joint_rate = [take(n_nodes, r.model.dof) for r in scene.robots]
+        self.pose = [take(n_nodes, 6) for _ in scene.objects]
+        self.pose_rate = [take(n_nodes, 6) for _ in scene.objects]
+        self.rest = [take(n_seg, RESTING_ORIENTATIONS) for _ in scene.objects]
+        m, p = len(scene.robots), len(scene.objects)
+        self.weight = take(m, p, n_seg)
+        self.delta = take(m, p)
+        self.theta = take(m, p)
+        self.size = counter
+
+    def robot_segment(self, robot: int, segment: int) -> np.ndarray:
+        """Indices ``[q_k, qd_k, q_k+1, qd_k+1]`` (flattened, 4n)."""
+        q, qd = self.joint[robot], self.joint_rate[robot]
+        return np.concatenate([q[segment], qd[segment], q[segment + 1], qd[segment + 1]])
+
+    def object_segment(self, obj: int, segment: int) -> np.ndarray:
+        """Indices ``[p_k, pd_k, p_k+1, pd_k+1]`` (flattened, 24)."""
+        p, pd = self.pose[obj], self.pose_rate[obj]
+        return np.concatenate([p[segment], pd[segment], p[segment + 1], pd[segment + 1]])
+
+
+@dataclasses.dataclass(frozen=True, eq=False)
+class TranscriptionContext:
+    """Everything a term builder needs to declare its residual families."""
+
+    scene: Scene
+    layout: Layout
+    groups: tuple[RobotGroup, ...]
+    segment_duration: float
+    surfaces: dict[str, np.ndarray]
+
+    @property
+    def pair_names(self) -> list[list[str]]:
+        """``"ROBOT/OBJECT"`` for every robot i, object j."""
+        return [[f"{r.name}/{o.name}" for o in self.scene.objects] for r in self.scene.robots]
+
+    def segment_times(self, segment: int, s: float) -> float:
+        """Absolute time of normalized time ``s`` in ``segment``."""
+        return (segment + s) * self.segment_duration
+
+    def mounts(self, group: RobotGroup) -> np.ndarray:
+        """[G, 4, 4] mount poses of a group's robots."""
+        return np.stack([self.scene.robots[i].mount.matrix() for i in group.robots])
+
+
+TermBuilder = Callable[[TranscriptionContext], list[ResidualFamily]]
+_TERMS: dict[str, TermBuilder] = {}
+
+
+def register_term(name: str) -> Callable[[TermBuilder], TermBuilder]:
+    """Register a term builder: ``builder(context) -> [ResidualFamily, ...]``.
+
+    Every registered term is part of every problem; pass one-off terms to
+    :func:`build_problem` (or :func:`dtamp.solve`) as ``extra_terms``.
+    """
+
+    def decorator(builder: TermBuilder) -> TermBuilder:
+        _TERMS[name] = builder
+        return builder
+
+    return decorator
+
+
+def registered_terms() -> dict[str, TermBuilder]:
+    """The registered term builders by name."""
+    return dict(_TERMS)
+
+
+def robot_groups(scene: Scene) -> tuple[RobotGroup, ...]:
+    """Group robots with identical chains (mounts may differ)."""
+    groups: dict[tuple, list[int]] = {}
+    models: dict[tuple, RobotModel] = {}
+    for i, robot in enumerate(scene.robots):
+        key = robot.model.signature()
+        groups.setdefault(key, []).append(i)
+        models.setdefault(key, robot.model)
+    return tuple(RobotGroup(model=models[k], robots=tuple(v)) for k, v in groups.items())
+
+
+class Problem:
+    """The least-squares problem: families, sparsity pattern and evaluators.
+
+    Construction analyses the structure once (row counts, the pattern of
+    J^T J, scatter maps); the jitted evaluators are then called every
+    iteration with new values of x and the penalty weights.
+    """
+
+    def __init__(self, scene: Scene, families: Sequence[ResidualFamily], context: TranscriptionContext):
+        self.scene = scene
+        self.context = context
+        self.layout = context.layout
+        self.families = tuple(f for f in families if f.instances > 0)
+        self.size = self.layout.size
+        self._analyse()
+        self._linearize = jax.jit(_linearize_impl, static_argnums=(0, 5, 6))
+        self._cost = jax.jit(_cost_impl, static_argnums=(0,))
+
+    # -- structure ---------------------------------------------------------
+    def _analyse(self) -> None:
+        n = self.size
+        keys, offsets = [], []
+        total = 0
+        for fam in self.families:
+            idx = fam.indices.astype(np.int64)
+            if len(np.unique(idx[0])) != idx.shape[1]:
+                raise ValueError(f"family {fam.name} gathers a variable twice")
+            rows_k = np.repeat(idx[:, :, None], idx.shape[1], axis=2)
+            cols_k = np.repeat(idx[:, None, :], idx.shape[1], axis=1)
+            keys.append((rows_k * n + cols_k).reshape(-1))
+            offsets.append(total)
+            total += keys[-1].size
+        diag = np.arange(n, dtype=np.int64) * (n + 1)
+        all_keys = np.concatenate([*keys, diag])
+        # CSC order: sort by column, then row.
+        cols = all_keys % n
+        rows = all_keys // n
+        unique, inverse = np.unique(cols * n + rows, return_inverse=True)
+        self.hessian_rows = (unique % n).astype(np.int32)
+        hessian_cols = unique // n
+        self.hessian_indptr = np.searchsorted(hessian_cols, np.arange(n + 1)).astype(np.int32)
+        self.hessian_nnz = int(unique.size)
+        self.diagonal_positions = inverse[total:].astype(np.int32)
+        self._scatter = tuple(
+            jnp.asarray(inverse[off : off + k.size].astype(np.int32)) for off, k in zip(offsets, keys, strict=True)
+        )
+        self._data = tuple(
+            (jnp.asarray(f.indices.astype(np.int32)), jax.tree_util.tree_map(jnp.asarray, f.params))
+            for f in self.families
+        )
+        self._spec = tuple((f.residual, f.kind, float(f.weight)) for f in self.families)
+        self.rows = int(sum(f.instances * self._family_rows(f) for f in self.families))
+
+    @staticmethod
+    def _family_rows(fam: ResidualFamily) -> int:
+        local = jnp.zeros(fam.indices.shape[1])
+        one = jax.tree_util.tree_map(lambda a: jnp.asarray(a)[0], fam.params)
+        return int(jax.eval_shape(fam.residual, local, one).shape[0])
+
+    @property
+    def constraint_families(self) -> list[str]:
+        """Names of the constraint (non-objective) families."""
+        return [f.name for f in self.families if f.kind != "objective"]
+
+    def counts(self) -> list[tuple[str, str, int, int]]:
+        """(name, kind, instances, rows) for every family."""
+        return [(f.name, f.kind, f.instances, f.instances * self._family_rows(f)) for f in self.families]
+
+    # -- evaluation --------------------------------------------------------
+    def linearize(self, x: np.ndarray, penalty: tuple[float, float]) -> tuple[float, np.ndarray, np.ndarray, dict]:
+        """Cost ||r||^2, gradient J^T r, data of J^T J (CSC pattern) and violations."""
+        cost, grad, hess, raw = self._linearize(
+            self._spec, jnp.asarray(x), jnp.asarray(penalty), self._data, self._scatter, self.size, self.hessian_nnz
+        )
+        return float(cost), np.asarray(grad), np.asarray(hess), self._violations(raw)
+
+    def cost(self, x: np.ndarray, penalty: tuple[float, float]) -> tuple[float, float]:
+        """(total cost, objective part) at x."""
+        total, objective = self._cost(self._spec, jnp.asarray(x), jnp.asarray(penalty), self._data)
+        return float(total), float(objective)
+
+    def residuals(self, x: np.ndarray) -> dict[str, np.ndarray]:
+        """Raw residual values per family, [I, m] (constraint sign as declared)."""
+        out = {}
+        for fam, (idx, params) in zip(self.families, self._data, strict=True):
+            out.setdefault(fam.name, [])
+            out[fam.name].append(np.asarray(jax.vmap(fam.residual)(jnp.asarray(x)[idx], params)))
+        return {k: np.concatenate(v) for k, v in out.items()}
+
+    def _violations(self, raw: tuple) -> dict[str, float]:
+        result: dict[str, float] = {}
+        for fam, value in zip(self.families, raw, strict=True):
+            if fam.kind == "objective":
+                continue
+            result[fam.name] = max(result.get(fam.name, 0.0), float(value))
+        return result
+
+    def violation_details(self, x: np.ndarray) -> list[dict[str, Any]]:
+        """Per instance violations, largest first: family, subject, time, amount."""
+        details = []
+        for fam, (idx, params) in zip(self.families, self._data, strict=True):
+            if fam.kind == "objective":
+                continue
+            values = np.asarray(jax.vmap(fam.residual)(jnp.asarray(x)[idx], params))
+            amount = np.abs(values) if fam.kind == "equality" else np.maximum(0.0, -values)
+            per_instance = amount.max(axis=1)
+            for k in np.flatnonzero(per_instance > 0):
+                details.append(
+                    {
+                        "family": fam.name,
+                        "subject": fam.subjects[k] if fam.subjects else "",
+                        "t": float(fam.times[k]) if fam.times is not None else None,
+                        "amount": float(per_instance[k]),
+                    }
+                )
+        details.sort(key=lambda d: -d["amount"])
+        return details
+
+
+def _family_terms(residual, kind, weight, x, penalty, idx, params):
+    """Values, scaled residuals and their Jacobian for one family."""
+
+    def with_aux(local, p):
+        value = residual(local, p)
+        return value, value
+
+    jac, value = jax.vmap(jax.jacrev(with_aux, has_aux=True))(x[idx], params)
+    if kind == "objective":
+        scale = jnp.sqrt(weight)
+        return value, scale * value, scale * jac
+    if kind == "equality":
+        scale = jnp.sqrt(weight * penalty[0])
+        return value, scale * value, scale * jac
+    # Cubic penalty mu * max(0, -c)^3 as the square of mu^0.5 * v^1.5.
+    scale = jnp.sqrt(weight * penalty[1])
+    violation = jnp.maximum(0.0, -value)
+    r = scale * violation**1.5
+    dr = -1.5 * scale * jnp.sqrt(violation)
+    return value, r, dr[..., None] * jac
+
+
+def _linearize_impl(spec, x, penalty, data, scatter, size, nnz):
+    cost = jnp.zeros(())
+    grad = jnp.zeros(size)
+    hess = jnp.zeros(nnz)
+    raw = []
+    for (residual, kind, weight), (idx, params), target in zip(spec, data, scatter, strict=True):
+        value, r, jac = _family_terms(residual, kind, weight, x, penalty, idx, params)
+        cost = cost + jnp.sum(r * r)
+        grad = grad.at[idx].add(jnp.einsum("im,iml->il", r, jac))
+        hess = hess.at[target].add(jnp.einsum("iml,imk->ilk", jac, jac).reshape(-1))
+        if kind == "equality":
+            raw.append(jnp.max(jnp.abs(value)))
+        elif kind == "inequality":
+            raw.append(jnp.max(jnp.maximum(0.0, -value)))
+        else:
+            raw.append(jnp.zeros(()))
+    return cost, grad, hess, tuple(raw)
+
+
+def _cost_impl(spec, x, penalty, data):
+    total = jnp.zeros(())
+    objective = jnp.zeros(())
+    for (residual, kind, weight), (idx, params) in zip(spec, data, strict=True):
+        value = jax.vmap(residual)(x[idx], params)
+        if kind == "objective":
+            part = weight * jnp.sum(value * value)
+            objective = objective + part
+        elif kind == "equality":
+            part = weight * penalty[0] * jnp.sum(value * value)
+        else:
+            part = weight * penalty[1] * jnp.sum(jnp.maximum(0.0, -value) ** 3)
+        total = total + part
+    return total, objective
+
+
+def build_problem(scene: Scene, extra_terms: Sequence[TermBuilder] = ()) -> Problem:
+    """Transcribe a scene: layout, all registered terms plus ``extra_terms``."""
+    import dtamp.terms  # noqa: F401  (registers the built-in terms)
+
+    layout = Layout(scene)
+    context = TranscriptionContext(
+        scene=scene,
+        layout=layout,
+        groups=robot_groups(scene),
+        segment_duration=scene.horizon / scene.segments,
+        surfaces=surface_height_params(scene.surfaces),
+    )
+    families: list[ResidualFamily] = []
+    for builder in [*_TERMS.values(), *extra_terms]:
+        families.extend(builder(context))
+    return Problem(scene, families, context)
+
+
+def initial_guess(problem: Problem) -> np.ndarray:
+    """Initialization of section V: robots at rest, weights 0.5, objects per setting.
+
+    ``hold_then_goal`` keeps each object at its start pose on every node but
+    the last, which is at the goal (experiment V-A); ``linear`` interpolates
+    position and rotation vector from start to goal.
+    """
+    scene, layout = problem.scene, problem.layout
+    x = np.zeros(layout.size)
+    nodes = scene.nodes
+    for i, robot in enumerate(scene.robots):
+        x[layout.joint[i]] = np.broadcast_to(robot.rest, (nodes, robot.model.dof))
+    for j, obj in enumerate(scene.objects):
+        start_rv = matrix_to_rotvec_np(obj.start.rotation)
+        goal_rv = _closest_rotvec(matrix_to_rotvec_np(obj.goal.rotation), start_rv)
+        start = np.concatenate([obj.start.position, start_rv])
+        goal = np.concatenate([obj.goal.position, goal_rv])
+        if scene.solver.object_init == "linear":
+            alpha = np.linspace(0.0, 1.0, nodes)[:, None]
+            poses = (1 - alpha) * start + alpha * goal
+            x[layout.pose_rate[j]] = np.broadcast_to((goal - start) / scene.horizon, (nodes, 6))
+            x[layout.pose_rate[j][0]] = 0.0
+            x[layout.pose_rate[j][-1]] = 0.0
+        else:
+            poses = np.broadcast_to(start, (nodes, 6)).copy()
+            poses[-1] = goal
+        x[layout.pose[j]] = poses
+        d = resting_index(obj.start.rotation)
+        rest = np.zeros(RESTING_ORIENTATIONS)
+        rest[d if d is not None else 0] = 1.0
+        x[layout.rest[j]] = rest
+    x[layout.weight] = scene.solver.initial_weight
+    # Grasp angle: approach the object from above at its start pose.
+    from dtamp.terms.grasp import top_down_theta
+
+    for j, obj in enumerate(scene.objects):
+        x[layout.theta[:, j]] = top_down_theta(obj)
+    return x
+
+
+def _closest_rotvec(rotvec: np.ndarray, reference: np.ndarray) -> np.ndarray:
+    """The rotation vector of the same rotation nearest to ``reference``."""
+    angle = np.linalg.norm(rotvec)
+    if angle < 1e-12:
+        return rotvec
+    axis = rotvec / angle
+    candidates = [axis * (angle + 2 * np.pi * k) for k in (-1, 0, 1)]
+    return min(candidates, key=lambda c: float(np.linalg.norm(c - reference)))

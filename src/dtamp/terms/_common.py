@@ -1,0 +1,55 @@
+"""Helpers shared by the term modules: spline evaluation, poses, features."""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from jaxtyping import Array, Float
+
+from dtamp import _hermite
+from dtamp._rotations import rotvec_to_matrix
+
+#: A rotation error is measured as the displacement (m) of points this far
+#: from the frame origin along two of its axes, so that one tolerance in
+#: metres serves positions and orientations alike.
+ORIENTATION_LENGTH = 0.1
+
+
+def spline_point(local: Float[Array, " k"], dim: int, s: Float[Array, ""], h: float) -> tuple[Array, Array, Array]:
+    """Value, velocity and acceleration of a segment's ``[a, va, b, vb]``."""
+    return _hermite.evaluate(local.reshape(4, dim), s, h, xp=jnp)
+
+
+def object_matrix(pose6: Float[Array, "6"]) -> Float[Array, "4 4"]:
+    """Object pose vector (position, rotation vector) to a 4x4 transform."""
+    return jnp.eye(4).at[:3, :3].set(rotvec_to_matrix(pose6[3:])).at[:3, 3].set(pose6[:3])
+
+
+def pose_features(transform: Float[Array, "4 4"]) -> Float[Array, "9"]:
+    """Position and two scaled rotation columns: smooth, zero difference iff equal poses."""
+    return jnp.concatenate(
+        [transform[:3, 3], ORIENTATION_LENGTH * transform[:3, 0], ORIENTATION_LENGTH * transform[:3, 2]]
+    )
+
+
+def axis_rotation(axis: Float[Array, "3"], angle: Float[Array, ""]) -> Float[Array, "3 3"]:
+    """Rotation by ``angle`` about a unit axis."""
+    k = jnp.array([[0.0, -axis[2], axis[1]], [axis[2], 0.0, -axis[0]], [-axis[1], axis[0], 0.0]])
+    return jnp.eye(3) + jnp.sin(angle) * k + (1.0 - jnp.cos(angle)) * (k @ k)
+
+
+def invert_transform(transform: Float[Array, "4 4"]) -> Float[Array, "4 4"]:
+    """Inverse of a rigid transform."""
+    rot_t = transform[:3, :3].T
+    return jnp.eye(4).at[:3, :3].set(rot_t).at[:3, 3].set(-rot_t @ transform[:3, 3])
+
+
+def feature_rate(fn, primal, tangent) -> tuple[Array, Array]:
+    """Features of ``fn(primal)`` and their time derivative along ``tangent``."""
+    return jax.jvp(lambda v: pose_features(fn(v)), (primal,), (tangent,))
+
+
+def finite_limits(values: np.ndarray, fill: float) -> np.ndarray:
+    """Replace infinite joint limits by a far finite value (keeps residuals finite)."""
+    return np.where(np.isfinite(values), values, fill)

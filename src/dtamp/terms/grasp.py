@@ -1,0 +1,178 @@
+"""Kinematic switches: the position constraint (3) and the velocity constraint (4).
+
+Grasp model (section IV): the end effector's approach axis (its z) is
+perpendicular to the object's long axis, its x axis is along the long axis,
+the grasp centre slides ``delta`` along the long axis from the object centre
+and the gripper turns by ``theta`` about it. At ``theta = 0`` the gripper
+approaches along the object's next axis after the long one (local +y for a
+block whose long axis is z).
+"""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from dtamp._scene import ObjectSpec
+from dtamp._transcription import CONSTRAINT_POINTS, ResidualFamily, TranscriptionContext, register_term
+from dtamp.terms._common import (
+    axis_rotation,
+    feature_rate,
+    invert_transform,
+    object_matrix,
+    pose_features,
+    spline_point,
+)
+
+#: Fingers stay this far (m) inside the object's ends: |delta| <= L/2 - margin.
+GRASP_END_MARGIN = 0.03
+
+
+def grasp_frame_axes(obj: ObjectSpec) -> np.ndarray:
+    """[3, 3] columns: end-effector x, y, z in the object frame at theta = 0."""
+    long_axis = obj.long_axis
+    eye = np.eye(3)
+    return np.stack([eye[long_axis], eye[(long_axis + 1) % 3], eye[(long_axis + 2) % 3]], axis=1)
+
+
+def delta_bounds(obj: ObjectSpec) -> tuple[float, float]:
+    """Bounds of the grasp offset along the long axis."""
+    half = max(0.5 * float(obj.size[obj.long_axis]) - GRASP_END_MARGIN, 0.0)
+    return -half, half
+
+
+def top_down_theta(obj: ObjectSpec) -> float:
+    """Grasp angle whose approach axis points down at the start pose."""
+    down = obj.start.rotation.T @ np.array([0.0, 0.0, -1.0])
+    axes = grasp_frame_axes(obj)
+    # Approach direction at theta is -sin(theta) * y0 + cos(theta) * z0.
+    return float(np.arctan2(-down @ axes[:, 1], down @ axes[:, 2]))
+
+
+def grasp_in_object(delta: jax.Array, theta: jax.Array, axes: jax.Array) -> jax.Array:
+    """4x4 pose of the end effector in the object frame while grasping."""
+    long_axis = axes[:, 0]
+    rot = axis_rotation(long_axis, theta) @ axes
+    return jnp.eye(4).at[:3, :3].set(rot).at[:3, 3].set(delta * long_axis)
+
+
+def grasp_in_object_np(delta: float, theta: float, obj: ObjectSpec) -> np.ndarray:
+    """NumPy twin of :func:`grasp_in_object` for writing results."""
+    return np.asarray(grasp_in_object(jnp.asarray(delta), jnp.asarray(theta), jnp.asarray(grasp_frame_axes(obj))))
+
+
+@register_term("grasp")
+def build(ctx: TranscriptionContext) -> list[ResidualFamily]:
+    """Position constraints per robot group, velocity constraints per object."""
+    return [*_position_families(ctx), _velocity_family(ctx)]
+
+
+def _position_families(ctx: TranscriptionContext) -> list[ResidualFamily]:
+    scene, layout, h = ctx.scene, ctx.layout, ctx.segment_duration
+    families = []
+    for group in ctx.groups:
+        model, dof = group.model, group.dof
+        mounts = ctx.mounts(group)
+
+        def residual(local, p, model=model, dof=dof):
+            q, _, _ = spline_point(local[: 4 * dof], dof, p["s"], h)
+            pose, _, _ = spline_point(local[4 * dof : 4 * dof + 24], 6, p["s"], h)
+            weight, delta, theta = local[-3], local[-2], local[-1]
+            ee = model.forward_kinematics(q, p["mount"])
+            target = object_matrix(pose) @ grasp_in_object(delta, theta, p["axes"])
+            return weight * (pose_features(ee) - pose_features(target))
+
+        indices, params, subjects, times = [], {"s": [], "mount": [], "axes": []}, [], []
+        for g, i in enumerate(group.robots):
+            for j, obj in enumerate(scene.objects):
+                axes = grasp_frame_axes(obj)
+                for k in range(scene.segments):
+                    for s in CONSTRAINT_POINTS:
+                        indices.append(
+                            np.concatenate(
+                                [
+                                    layout.robot_segment(i, k),
+                                    layout.object_segment(j, k),
+                                    [layout.weight[i, j, k], layout.delta[i, j], layout.theta[i, j]],
+                                ]
+                            )
+                        )
+                        params["s"].append(s)
+                        params["mount"].append(mounts[g])
+                        params["axes"].append(axes)
+                        subjects.append(ctx.pair_names[i][j])
+                        times.append(ctx.segment_times(k, s))
+        families.append(
+            ResidualFamily(
+                name="position",
+                kind="equality",
+                residual=residual,
+                indices=np.array(indices),
+                params={key: np.array(v) for key, v in params.items()},
+                subjects=tuple(subjects),
+                times=np.array(times),
+            )
+        )
+    return families
+
+
+def _velocity_family(ctx: TranscriptionContext) -> ResidualFamily:
+    scene, layout, h = ctx.scene, ctx.layout, ctx.segment_duration
+    groups = ctx.groups
+    # Local layout: object segment (24), then per group, per robot:
+    # robot segment (4n), weight, delta, theta.
+    group_sizes = tuple((len(g.robots), 4 * g.dof + 3) for g in groups)
+
+    def residual(local, p):
+        pose, pose_rate, _ = spline_point(local[:24], 6, p["s"], h)
+        _, object_rate = feature_rate(object_matrix, pose, pose_rate)
+        carried = jnp.zeros(9)
+        offset = 24
+        for group, (count, width), mounts in zip(groups, group_sizes, p["mounts"], strict=True):
+            block = local[offset : offset + count * width].reshape(count, width)
+            offset += count * width
+            dof, model = group.dof, group.model
+
+            def robot_rate(row, mount, dof=dof, model=model):
+                q, qd, _ = spline_point(row[: 4 * dof], dof, p["s"], h)
+                weight, delta, theta = row[-3], row[-2], row[-1]
+                object_in_ee = invert_transform(grasp_in_object(delta, theta, p["axes"]))
+                _, rate = feature_rate(lambda v: model.forward_kinematics(v, mount) @ object_in_ee, q, qd)
+                return weight * rate
+
+            carried = carried + jnp.sum(jax.vmap(robot_rate)(block, mounts), axis=0)
+        return object_rate - carried
+
+    indices, subjects, times = [], [], []
+    params: dict = {"s": [], "axes": [], "mounts": tuple([] for _ in groups)}
+    group_mounts = [ctx.mounts(g) for g in groups]
+    for j, obj in enumerate(scene.objects):
+        axes = grasp_frame_axes(obj)
+        for k in range(scene.segments):
+            for s in CONSTRAINT_POINTS:
+                parts = [layout.object_segment(j, k)]
+                for group in groups:
+                    for i in group.robots:
+                        parts.append(layout.robot_segment(i, k))
+                        parts.append([layout.weight[i, j, k], layout.delta[i, j], layout.theta[i, j]])
+                indices.append(np.concatenate(parts))
+                params["s"].append(s)
+                params["axes"].append(axes)
+                for g, mounts in enumerate(group_mounts):
+                    params["mounts"][g].append(mounts)
+                subjects.append(obj.name)
+                times.append(ctx.segment_times(k, s))
+    return ResidualFamily(
+        name="velocity",
+        kind="equality",
+        residual=residual,
+        indices=np.array(indices),
+        params={
+            "s": np.array(params["s"]),
+            "axes": np.array(params["axes"]),
+            "mounts": tuple(np.array(m) for m in params["mounts"]),
+        },
+        subjects=tuple(subjects),
+        times=np.array(times),
+    )

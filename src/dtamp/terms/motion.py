@@ -1,0 +1,103 @@
+"""The objective of (5): beta1 f_v + beta2 f_a + beta3 f_ee, and optionally f_a(p_j).
+
+Each integral over a segment is a 3-point Gauss-Legendre sum; the residual is
+the integrand at a quadrature point times sqrt(quadrature weight * h), so the
+sum of squares is the integral (exact for joint velocity and acceleration).
+"""
+
+from __future__ import annotations
+
+import jax
+import numpy as np
+
+from dtamp._transcription import (
+    QUADRATURE_POINTS,
+    QUADRATURE_WEIGHTS,
+    ResidualFamily,
+    TranscriptionContext,
+    register_term,
+)
+from dtamp.terms._common import spline_point
+
+
+@register_term("motion")
+def build(ctx: TranscriptionContext) -> list[ResidualFamily]:
+    """Joint velocity, joint acceleration, end-effector velocity, object acceleration."""
+    scene, layout, h = ctx.scene, ctx.layout, ctx.segment_duration
+    weights = scene.objective
+    quad_scale = np.sqrt(QUADRATURE_WEIGHTS * h)
+    points = len(QUADRATURE_POINTS)
+    families = []
+    for group in ctx.groups:
+        dof, model = group.dof, group.model
+        mounts = ctx.mounts(group)
+        indices, subjects, times, mount_rows = [], [], [], []
+        for g, i in enumerate(group.robots):
+            for k in range(scene.segments):
+                for s in QUADRATURE_POINTS:
+                    indices.append(layout.robot_segment(i, k))
+                    subjects.append(scene.robots[i].name)
+                    times.append(ctx.segment_times(k, s))
+                    mount_rows.append(mounts[g])
+        count = len(indices)
+        params = {
+            "s": np.tile(QUADRATURE_POINTS, count // points),
+            "scale": np.tile(quad_scale, count // points),
+        }
+
+        def joint_velocity(local, p, dof=dof):
+            _, qd, _ = spline_point(local, dof, p["s"], h)
+            return p["scale"] * qd
+
+        def joint_acceleration(local, p, dof=dof):
+            _, _, qdd = spline_point(local, dof, p["s"], h)
+            return p["scale"] * qdd
+
+        def ee_velocity(local, p, dof=dof, model=model):
+            q, qd, _ = spline_point(local, dof, p["s"], h)
+            _, rate = jax.jvp(lambda v: model.forward_kinematics(v, p["mount"])[:3, 3], (q,), (qd,))
+            return p["scale"] * rate
+
+        common = {"indices": np.array(indices), "subjects": tuple(subjects), "times": np.array(times)}
+        for name, fn, weight, extra in (
+            ("joint_velocity", joint_velocity, weights.joint_velocity, {}),
+            ("joint_acceleration", joint_acceleration, weights.joint_acceleration, {}),
+            ("ee_velocity", ee_velocity, weights.ee_velocity, {"mount": np.array(mount_rows)}),
+        ):
+            if weight > 0:
+                families.append(
+                    ResidualFamily(
+                        name=name, kind="objective", residual=fn, params={**params, **extra}, weight=weight, **common
+                    )
+                )
+
+    if weights.object_acceleration > 0:
+
+        def object_acceleration(local, p):
+            _, _, acc = spline_point(local, 6, p["s"], h)
+            return p["scale"] * acc
+
+        indices, subjects, times = [], [], []
+        for j, obj in enumerate(scene.objects):
+            for k in range(scene.segments):
+                for s in QUADRATURE_POINTS:
+                    indices.append(layout.object_segment(j, k))
+                    subjects.append(obj.name)
+                    times.append(ctx.segment_times(k, s))
+        count = len(indices)
+        families.append(
+            ResidualFamily(
+                name="object_acceleration",
+                kind="objective",
+                residual=object_acceleration,
+                indices=np.array(indices),
+                params={
+                    "s": np.tile(QUADRATURE_POINTS, count // points),
+                    "scale": np.tile(quad_scale, count // points),
+                },
+                weight=weights.object_acceleration,
+                subjects=tuple(subjects),
+                times=np.array(times),
+            )
+        )
+    return families
