@@ -2,14 +2,15 @@
 
 from __future__ import annotations
 
+import dataclasses
 from collections.abc import Sequence
 
 import numpy as np
 
 from dtamp._plan import Result
 from dtamp._scene import Scene
-from dtamp._solver import ProgressFn, StopFn, gauss_newton
-from dtamp._transcription import Problem, TermBuilder, build_problem, initial_guess
+from dtamp._solver import ProgressFn, SolveReport, StopFn, gauss_newton
+from dtamp._transcription import Problem, TermBuilder, build_problem, initial_guess, warmup_mask
 
 
 def solve(
@@ -42,5 +43,36 @@ def solve(
     x0 = initial_guess(problem) if initial is None else np.asarray(initial, dtype=float)
     if x0.shape != (problem.size,):
         raise ValueError(f"initial iterate has {x0.shape} entries, the problem has {problem.size} variables")
-    x, report = gauss_newton(problem, x0, scene.solver, scene.penalty, progress=progress, should_stop=should_stop)
+    settings = scene.solver
+    warmup: SolveReport | None = None
+    if initial is None and settings.warmup_iterations > 0:
+        # Stage one (see SolverSettings.warmup_iterations): robots only.
+        x0, warmup = gauss_newton(
+            problem,
+            x0,
+            dataclasses.replace(settings, max_iterations=settings.warmup_iterations),
+            scene.penalty,
+            progress=progress,
+            should_stop=should_stop,
+            frozen=warmup_mask(problem),
+        )
+        if warmup.status in ("interrupted", "time_limit"):
+            return Result(scene, problem, x0, dataclasses.replace(warmup, converged=False))
+    x, report = gauss_newton(problem, x0, settings, scene.penalty, progress=progress, should_stop=should_stop)
+    if warmup is not None:
+        report = _merge(warmup, report)
     return Result(scene, problem, x, report)
+
+
+def _merge(warmup: SolveReport, main: SolveReport) -> SolveReport:
+    """One report for both stages (iterations numbered on)."""
+    offset = warmup.iterations
+    history = warmup.history + [dataclasses.replace(h, iteration=h.iteration + offset) for h in main.history]
+    return dataclasses.replace(
+        main,
+        iterations=warmup.iterations + main.iterations,
+        warmup_iterations=warmup.iterations,
+        compile_s=warmup.compile_s + main.compile_s,
+        solve_s=warmup.solve_s + main.solve_s,
+        history=history,
+    )

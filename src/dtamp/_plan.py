@@ -262,6 +262,7 @@ class Result:
                 "variables": rep.variables,
                 "residual_rows": rep.residual_rows,
                 "iterations": rep.iterations,
+                "warmup_iterations": rep.warmup_iterations,
                 "converged": rep.converged,
                 "status": rep.status,
                 "compile_s": rep.compile_s,

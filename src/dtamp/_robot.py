@@ -212,7 +212,7 @@ def _fixed_joint_element(name: str, parent: str, child: str, transform: np.ndarr
     return joint
 
 
-def _joint_motion(joint_type: str, axis: Float[Array, "3"], value: Float[Array, ""]) -> Float[Array, "4 4"]:
+def _joint_motion(joint_type: str, axis: Float[Array, 3], value: Float[Array, ""]) -> Float[Array, "4 4"]:
     if joint_type == "prismatic":
         return jnp.eye(4).at[:3, 3].set(axis * value)
     # Rodrigues for a unit axis; always smooth in the angle.

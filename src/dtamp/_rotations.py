@@ -15,7 +15,7 @@ from jaxtyping import Array, Float
 _SMALL_ANGLE_SQ = 1e-8
 
 
-def _skew(v: Float[Array, "3"]) -> Float[Array, "3 3"]:
+def _skew(v: Float[Array, 3]) -> Float[Array, "3 3"]:
     zero = jnp.zeros_like(v[0])
     return jnp.array(
         [
@@ -26,7 +26,7 @@ def _skew(v: Float[Array, "3"]) -> Float[Array, "3 3"]:
     )
 
 
-def rotvec_to_matrix(rotvec: Float[Array, "3"]) -> Float[Array, "3 3"]:
+def rotvec_to_matrix(rotvec: Float[Array, 3]) -> Float[Array, "3 3"]:
     """Rodrigues' formula, differentiable at zero (Taylor branch).
 
     Args:

@@ -123,9 +123,11 @@ class PenaltySettings:
     """
 
     equality: float = 1e3
-    inequality: float = 1e3
+    # Cubic: a violation v costs inequality * v^3, so matching an equality
+    # violation of 1e-3 needs a weight 1e3 times larger.
+    inequality: float = 1e6
     growth: float = 10.0
-    max: float = 1e7
+    max: float = 1e9
 
 
 @dataclasses.dataclass(frozen=True)
@@ -137,9 +139,16 @@ class SolverSettings:
     violation_tolerance: float = 1e-3
     cost_tolerance: float = 1e-4
     initial_damping: float = 1e-4
-    initial_weight: float = 0.5
+    # Initial w_ij; negative means 1 / (number of robots), so that each
+    # object's weights sum to one (the paper's 0.5 for two robots).
+    initial_weight: float = -1.0
     object_init: str = "linear"  # or "hold_then_goal"
     fix_robot_start: bool = True
+    # Iterations run first with object trajectories (and, if set, the
+    # weights) frozen, so that robots move towards the objects' initial paths
+    # before any weight may collapse (the two-stage initialization of V-B).
+    warmup_iterations: int = 10
+    warmup_freeze_weights: bool = True
 
 
 @dataclasses.dataclass(frozen=True, eq=False)
@@ -367,16 +376,16 @@ def _read_dataclass(reader: _Reader, node: Any, field: str, cls: type) -> Any:
         if isinstance(default, bool):
             values[key] = reader.boolean(value, sub)
         elif isinstance(default, int):
-            values[key] = reader.integer(value, sub, minimum=1)
+            values[key] = reader.integer(value, sub, minimum=0 if key == "warmup_iterations" else 1)
         elif isinstance(default, float):
-            values[key] = reader.number(value, sub, minimum=0.0)
+            values[key] = reader.number(value, sub, minimum=None if key == "initial_weight" else 0.0)
         else:
             values[key] = reader.string(value, sub)
     result = cls(**values)
     if cls is SolverSettings and result.object_init not in ("hold_then_goal", "linear"):
         raise reader.fail(_join(field, "object_init"), "must be 'hold_then_goal' or 'linear'")
-    if cls is SolverSettings and not 0.0 <= result.initial_weight <= 1.0:
-        raise reader.fail(_join(field, "initial_weight"), "must be within [0, 1]")
+    if cls is SolverSettings and result.initial_weight > 1.0:
+        raise reader.fail(_join(field, "initial_weight"), "must be <= 1 (negative: 1 / number of robots)")
     if cls is PenaltySettings and (result.equality <= 0 or result.inequality <= 0 or result.growth < 1):
         raise reader.fail(field, "penalty weights must be > 0 and growth >= 1")
     return result

@@ -77,7 +77,7 @@ class SparseCholesky:
         except ValueError as exc:
             raise np.linalg.LinAlgError(str(exc)) from None
         out = np.zeros_like(rhs)
-        solver.solve(np.ascontiguousarray(rhs), out)
+        solver.solve(np.array(rhs, dtype=np.float64, order="C"), out)
         if not np.all(np.isfinite(out)):
             raise np.linalg.LinAlgError("non-finite solution")
         return out
@@ -113,6 +113,7 @@ class SolveReport:
     penalty: tuple[float, float]
     history: list[IterationRecord]
     backend: str
+    warmup_iterations: int = 0
 
     @property
     def largest_violation(self) -> float:

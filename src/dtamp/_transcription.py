@@ -416,13 +416,27 @@ def initial_guess(problem: Problem) -> np.ndarray:
         rest = np.zeros(RESTING_ORIENTATIONS)
         rest[d if d is not None else 0] = 1.0
         x[layout.rest[j]] = rest
-    x[layout.weight] = scene.solver.initial_weight
+    weight = scene.solver.initial_weight
+    x[layout.weight] = weight if weight >= 0 else 1.0 / len(scene.robots)
     # Grasp angle: approach the object from above at its start pose.
     from dtamp.terms.grasp import top_down_theta
 
     for j, obj in enumerate(scene.objects):
         x[layout.theta[:, j]] = top_down_theta(obj)
     return x
+
+
+def warmup_mask(problem: Problem) -> np.ndarray:
+    """Variables frozen during the warm-up stage: object trajectories, and the
+    association weights when ``solver.warmup_freeze_weights`` is set."""
+    layout = problem.layout
+    mask = np.zeros(layout.size, dtype=bool)
+    for j in range(len(problem.scene.objects)):
+        mask[layout.pose[j]] = True
+        mask[layout.pose_rate[j]] = True
+    if problem.scene.solver.warmup_freeze_weights:
+        mask[layout.weight] = True
+    return mask
 
 
 def _closest_rotvec(rotvec: np.ndarray, reference: np.ndarray) -> np.ndarray:

@@ -21,19 +21,19 @@ def spline_point(local: Float[Array, " k"], dim: int, s: Float[Array, ""], h: fl
     return _hermite.evaluate(local.reshape(4, dim), s, h, xp=jnp)
 
 
-def object_matrix(pose6: Float[Array, "6"]) -> Float[Array, "4 4"]:
+def object_matrix(pose6: Float[Array, 6]) -> Float[Array, "4 4"]:
     """Object pose vector (position, rotation vector) to a 4x4 transform."""
     return jnp.eye(4).at[:3, :3].set(rotvec_to_matrix(pose6[3:])).at[:3, 3].set(pose6[:3])
 
 
-def pose_features(transform: Float[Array, "4 4"]) -> Float[Array, "9"]:
+def pose_features(transform: Float[Array, "4 4"]) -> Float[Array, 9]:
     """Position and two scaled rotation columns: smooth, zero difference iff equal poses."""
     return jnp.concatenate(
         [transform[:3, 3], ORIENTATION_LENGTH * transform[:3, 0], ORIENTATION_LENGTH * transform[:3, 2]]
     )
 
 
-def axis_rotation(axis: Float[Array, "3"], angle: Float[Array, ""]) -> Float[Array, "3 3"]:
+def axis_rotation(axis: Float[Array, 3], angle: Float[Array, ""]) -> Float[Array, "3 3"]:
     """Rotation by ``angle`` about a unit axis."""
     k = jnp.array([[0.0, -axis[2], axis[1]], [axis[2], 0.0, -axis[0]], [-axis[1], axis[0], 0.0]])
     return jnp.eye(3) + jnp.sin(angle) * k + (1.0 - jnp.cos(angle)) * (k @ k)

@@ -1,0 +1,21 @@
+# Experiment V-F (Table I): 2 UR5s on a line, 1.2 m apart, facing +y.
+# The block starts where only the first arm reaches and must end where only
+# the last arm reaches; non-neighbours are too far apart to hand over, so the
+# plan needs k - 1 handovers between neighbours.
+name: chain_2
+horizon: 9.0
+nodes: 10
+robots:
+  - name: ur5_1
+    model: ur5
+    mount: {position: [0.0, 0.0, 0.0], rpy: [0.0, 0.0, 1.5707963267948966]}
+  - name: ur5_2
+    model: ur5
+    mount: {position: [1.2, 0.0, 0.0], rpy: [0.0, 0.0, 1.5707963267948966]}
+objects:
+  - name: block
+    size: [0.06, 0.06, 0.2]
+    start: {position: [-0.45, 0.45, 0.03], rpy: [1.5707963267948966, 0.0, 0.0]}
+    goal: {position: [1.65, 0.45, 0.03], rpy: [1.5707963267948966, 0.0, 0.0]}
+surfaces:
+  - {name: floor, height: 0.0}
