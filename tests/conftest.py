@@ -1,0 +1,35 @@
+"""Shared fixtures: solved chain scenes (solved once per test session)."""
+
+from __future__ import annotations
+
+import os
+
+# Single-threaded BLAS: two threads on two shared cores measured 10x slower.
+os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
+os.environ.setdefault("OMP_NUM_THREADS", "1")
+
+from pathlib import Path  # noqa: E402
+
+import pytest  # noqa: E402
+
+import dtamp  # noqa: E402
+
+ROOT = Path(__file__).resolve().parents[1]
+SCENES = ROOT / "scenes"
+
+
+@pytest.fixture(scope="session")
+def solved(tmp_path_factory):
+    """Solve a scene once per session; returns (result, folder with result.json)."""
+    cache: dict[str, tuple[dtamp.Result, Path]] = {}
+
+    def get(name: str) -> tuple[dtamp.Result, Path]:
+        if name not in cache:
+            scene = dtamp.load_scene(SCENES / "paper" / f"{name}.yaml")
+            result = dtamp.solve(scene)
+            folder = tmp_path_factory.mktemp(name)
+            result.save(folder)
+            cache[name] = (result, folder)
+        return cache[name]
+
+    return get

@@ -1,0 +1,42 @@
+import json
+import subprocess
+import sys
+
+import pytest
+
+from dtamp.cli import build_parser, main
+
+from .conftest import SCENES
+
+
+def test_help_everywhere(capsys):
+    for argv in (["--help"], ["solve", "--help"], ["demo", "--help"], ["info", "--help"], ["check", "--help"]):
+        with pytest.raises(SystemExit) as info:
+            build_parser().parse_args(argv)
+        assert info.value.code == 0
+        assert "usage: dtamp" in capsys.readouterr().out
+
+
+def test_info_prints_variables_and_families(capsys):
+    assert main(["info", str(SCENES / "paper" / "chain_2.yaml")]) == 0
+    out = capsys.readouterr().out
+    assert "variables: 436" in out
+    for name in ("position", "velocity", "resting", "capacity", "joint_limits"):
+        assert name in out
+    assert "ur5_1" in out and "block" in out
+
+
+def test_demo_command_hands_over(tmp_path):
+    """`dtamp demo` in a fresh process: a handover plan, result written, check passes."""
+    out = tmp_path / "demo"
+    proc = subprocess.run(
+        [sys.executable, "-m", "dtamp.cli", "demo", "--out", str(out)], capture_output=True, text=True, timeout=600
+    )
+    assert proc.returncode == 0, proc.stderr
+    assert "handover" in proc.stdout and "left -> right" in proc.stdout
+    assert "iter" in proc.stderr and "variables: 436" in proc.stderr
+    data = json.loads((out / "result.json").read_text())
+    assert data["converged"] and [e["type"] for e in data["events"]] == ["pick", "handover", "place"]
+    assert main(["check", str(out)]) == 0
+    # An existing result is not overwritten without --force.
+    assert main(["demo", "--out", str(out)]) == 2

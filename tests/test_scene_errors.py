@@ -1,0 +1,104 @@
+"""Malformed scenes: the error names the file, the field and the reason; exit code 2."""
+
+import copy
+
+import pytest
+import yaml
+
+import dtamp
+from dtamp.cli import main
+
+from .conftest import SCENES
+
+BASE = yaml.safe_load((SCENES / "paper" / "chain_2.yaml").read_text())
+
+
+def _with(change):
+    doc = copy.deepcopy(BASE)
+    change(doc)
+    return doc
+
+
+def _set(path, value):
+    def change(doc):
+        node = doc
+        for key in path[:-1]:
+            node = node[key]
+        node[path[-1]] = value
+
+    return change
+
+
+def _delete(path):
+    def change(doc):
+        node = doc
+        for key in path[:-1]:
+            node = node[key]
+        del node[path[-1]]
+
+    return change
+
+
+CASES = [
+    ("unknown key", _set(["objects", 0, "sise"], [1, 1, 1]), "objects[0].sise", "did you mean 'size'"),
+    ("missing field", _delete(["objects", 0, "goal"]), "objects[0].goal", "missing required field"),
+    ("wrong type", _set(["horizon"], "long"), "horizon", "expected a number"),
+    ("non-finite", _set(["objects", 0, "size", 1], float("nan")), "objects[0].size[1]", "finite"),
+    ("size <= 0", _set(["objects", 0, "size", 2], 0.0), "objects[0].size[2]", "must be > 0"),
+    (
+        "bad quaternion",
+        _set(["objects", 0, "goal"], {"position": [1, 0.45, 0.1], "quaternion": [1, 1, 0, 0]}),
+        "objects[0].goal.quaternion",
+        "unit quaternion",
+    ),
+    ("duplicate name", _set(["robots", 1, "name"], "ur5_1"), "robots[1].name", "duplicate name"),
+    ("unknown model", _set(["robots", 0, "model"], "ur55"), "robots[0].model", "did you mean 'ur5'"),
+    (
+        "missing urdf",
+        lambda d: d["robots"][0].update({"urdf": "nope.urdf", "flange_link": "x"}) or d["robots"][0].pop("model"),
+        "robots[0].urdf",
+        "not found",
+    ),
+    (
+        "rest outside limits",
+        _set(["robots", 0, "rest"], [0, 0, 4.0, 0, 0, 0]),
+        "robots[0].rest[2]",
+        "outside the limits",
+    ),
+    ("rest wrong length", _set(["robots", 0, "rest"], [0, 0]), "robots[0].rest", "expected 6 numbers"),
+    ("N < 2", _set(["nodes"], 1), "nodes", "must be >= 2"),
+    ("T <= 0", _set(["horizon"], 0), "horizon", "must be > 0"),
+    (
+        "below floor",
+        _set(["objects", 0, "start", "position"], [-0.45, 0.45, -0.2]),
+        "objects[0].start.position",
+        "does not rest on the surface",
+    ),
+    ("not face down", _set(["objects", 0, "start", "rpy"], [0.3, 0, 0]), "objects[0].start.rpy", "face down"),
+    ("empty robots", _set(["robots"], []), "robots", "non-empty list"),
+]
+
+
+@pytest.mark.parametrize("label,change,field,reason", CASES, ids=[c[0] for c in CASES])
+def test_malformed_scene_names_file_field_reason(label, change, field, reason, tmp_path, capsys):
+    path = tmp_path / "scene.yaml"
+    path.write_text(yaml.safe_dump(_with(change)))
+    with pytest.raises(dtamp.SceneError) as info:
+        dtamp.load_scene(path)
+    assert info.value.field == field
+    assert reason in info.value.reason
+    assert str(path) in str(info.value)
+    code = main(["info", str(path)])
+    err = capsys.readouterr().err
+    assert code == 2
+    assert field in err and reason in err and str(path) in err
+    assert "Traceback" not in err
+
+
+def test_not_yaml_and_missing_file(tmp_path, capsys):
+    bad = tmp_path / "bad.yaml"
+    bad.write_text("robots: [\n")
+    assert main(["solve", str(bad)]) == 2
+    assert "not valid YAML" in capsys.readouterr().err
+    assert main(["solve", str(tmp_path / "missing.yaml")]) == 2
+    assert "cannot read" in capsys.readouterr().err

@@ -1,0 +1,146 @@
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+import scipy.sparse
+
+import dtamp
+from dtamp._transcription import initial_guess
+
+from .conftest import SCENES
+
+TABLE_I = {1: 305, 2: 436, 3: 567, 4: 698, 5: 829}
+
+
+@pytest.mark.parametrize("arms", sorted(TABLE_I))
+def test_variable_count_reproduces_table_1(arms):
+    scene = dtamp.load_scene(SCENES / "paper" / f"chain_{arms}.yaml")
+    assert scene.nodes == 10
+    problem = dtamp.build_problem(scene)
+    assert problem.size == TABLE_I[arms]
+
+
+def _table_scene():
+    """Two robots, one object resting on a table: every family, table blending included."""
+    doc = {
+        "horizon": 4.0,
+        "nodes": 4,
+        "robots": [
+            {"name": "a", "model": "ur5", "mount": {"position": [0, 0, 0]}},
+            {"name": "b", "model": "panda", "mount": {"position": [1.0, 0, 0], "rpy": [0, 0, 3.14159]}},
+        ],
+        "objects": [
+            {
+                "name": "box",
+                "size": [0.05, 0.07, 0.2],
+                "start": {"position": [0.5, 0.3, 0.435], "rpy": [1.5707963267948966, 0, 0]},
+                "goal": {"position": [0.5, -0.3, 0.025], "rpy": [0, 1.5707963267948966, 0]},
+            }
+        ],
+        "surfaces": [
+            {"name": "floor", "height": 0.0},
+            {"name": "table", "height": 0.4, "center": [0.5, 0.3], "extent": [0.4, 0.3]},
+        ],
+        "objective": {"object_acceleration": 0.1},
+    }
+    return dtamp.parse_scene(doc, file="table.yaml")
+
+
+@pytest.fixture(scope="module")
+def table_problem():
+    return dtamp.build_problem(_table_scene())
+
+
+def test_every_family_jacobian_matches_finite_differences(table_problem):
+    problem = table_problem
+    rng = np.random.default_rng(0)
+    x = initial_guess(problem) + rng.normal(0.0, 0.05, problem.size)
+    names = set()
+    for fam in problem.families:
+        names.add(fam.name)
+        for k in rng.choice(fam.instances, size=min(3, fam.instances), replace=False):
+            local = jnp.asarray(x[fam.indices[k]])
+            params = jax.tree_util.tree_map(lambda a, k=k: jnp.asarray(a)[k], fam.params)
+            jac = np.asarray(jax.jacrev(fam.residual)(local, params))
+            eps = 1e-6
+            cols = []
+            for c in range(local.shape[0]):
+                plus = np.asarray(fam.residual(local.at[c].add(eps), params))
+                minus = np.asarray(fam.residual(local.at[c].add(-eps), params))
+                cols.append((plus - minus) / (2 * eps))
+            fd = np.stack(cols, axis=1)
+            np.testing.assert_allclose(jac, fd, atol=2e-6, rtol=1e-5, err_msg=fam.name)
+    expected = {
+        "position",
+        "velocity",
+        "resting",
+        "resting_sum",
+        "resting_bounds",
+        "joint_limits",
+        "delta_bounds",
+        "weight_bounds",
+        "capacity",
+        "object_boundary",
+        "robot_boundary",
+        "joint_velocity",
+        "joint_acceleration",
+        "ee_velocity",
+        "object_acceleration",
+    }
+    assert expected <= names
+
+
+def test_assembled_gradient_and_gauss_newton_matrix(table_problem):
+    """J^T r and J^T J from the scattered blocks equal a dense assembly."""
+    problem = table_problem
+    rng = np.random.default_rng(1)
+    x = initial_guess(problem) + rng.normal(0.0, 0.05, problem.size)
+    penalty = (1e2, 1e4)
+    cost, grad, hess, _ = problem.linearize(x, penalty)
+
+    # Dense reference: stack scaled residuals of all families and differentiate.
+    def all_residuals(xx):
+        parts = []
+        for fam, (idx, params) in zip(problem.families, problem._data, strict=True):
+            value = jax.vmap(fam.residual)(xx[idx], params).reshape(-1)
+            if fam.kind == "objective":
+                parts.append(jnp.sqrt(fam.weight) * value)
+            elif fam.kind == "equality":
+                parts.append(jnp.sqrt(fam.weight * penalty[0]) * value)
+            else:
+                parts.append(jnp.sqrt(fam.weight * penalty[1]) * jnp.maximum(0.0, -value) ** 1.5)
+        return jnp.concatenate(parts)
+
+    r = np.asarray(all_residuals(jnp.asarray(x)))
+    jac = np.asarray(jax.jacfwd(all_residuals)(jnp.asarray(x)))
+    assert r.shape[0] == problem.rows
+    np.testing.assert_allclose(cost, r @ r, rtol=1e-10)
+    np.testing.assert_allclose(grad, jac.T @ r, rtol=1e-8, atol=1e-8)
+    dense = scipy.sparse.csc_matrix((hess, problem.hessian_rows, problem.hessian_indptr), shape=(problem.size,) * 2)
+    np.testing.assert_allclose(dense.toarray(), jac.T @ jac, rtol=1e-8, atol=1e-8)
+    # The penalized cost agrees with the residual vector.
+    np.testing.assert_allclose(problem.cost(x, penalty)[0], r @ r, rtol=1e-10)
+
+
+def test_residuals_are_finite_at_random_points(table_problem):
+    rng = np.random.default_rng(2)
+    for scale in (0.1, 1.0, 10.0):
+        x = rng.normal(0.0, scale, table_problem.size)
+        cost, grad, hess, _ = table_problem.linearize(x, (1e3, 1e6))
+        assert np.isfinite(cost) and np.all(np.isfinite(grad)) and np.all(np.isfinite(hess))
+
+
+def test_orientation_residual_smooth_through_half_turn(table_problem):
+    """The object-boundary residual stays smooth for rotations near pi (no log map)."""
+    fam = next(f for f in table_problem.families if f.name == "object_boundary")
+    params = jax.tree_util.tree_map(lambda a: jnp.asarray(a)[0], fam.params)
+    angles = np.linspace(np.pi - 0.01, np.pi + 0.01, 21)
+    values = []
+    for angle in angles:
+        local = jnp.zeros(12).at[3].set(angle)
+        values.append(np.asarray(fam.residual(local, params)))
+    values = np.array(values)
+    second_difference = np.abs(values[2:] - 2 * values[1:-1] + values[:-2]).max()
+    assert second_difference < 1e-4
+    jac = jax.jacrev(fam.residual)(jnp.zeros(12).at[3].set(np.pi), params)
+    assert np.all(np.isfinite(np.asarray(jac)))
