@@ -117,7 +117,7 @@ def test_assembled_gradient_and_gauss_newton_matrix(table_problem):
     np.testing.assert_allclose(cost, r @ r, rtol=1e-10)
     np.testing.assert_allclose(grad, jac.T @ r, rtol=1e-8, atol=1e-8)
     dense = scipy.sparse.csc_matrix((hess, problem.hessian_rows, problem.hessian_indptr), shape=(problem.size,) * 2)
-    np.testing.assert_allclose(dense.toarray(), jac.T @ jac, rtol=1e-8, atol=1e-8)
+    np.testing.assert_allclose(dense.toarray(), np.tril(jac.T @ jac), rtol=1e-8, atol=1e-8)
     # The penalized cost agrees with the residual vector.
     np.testing.assert_allclose(problem.cost(x, penalty)[0], r @ r, rtol=1e-10)
 

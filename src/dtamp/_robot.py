@@ -150,11 +150,34 @@ class RobotModel:
         Returns:
             The 4x4 homogeneous transform of the end effector in the world.
         """
-        transform = mount
+        rot, pos = self.forward_kinematics_frame(q, mount)
+        top = jnp.concatenate([rot, pos[:, None]], axis=1)
+        return jnp.concatenate([top, jnp.array([[0.0, 0.0, 0.0, 1.0]])], axis=0)
+
+    def forward_kinematics_frame(
+        self, q: Float[Array, " n"], mount: Float[Array, "4 4"]
+    ) -> tuple[Float[Array, "3 3"], Float[Array, 3]]:
+        """End-effector rotation and position in the world.
+
+        Works on (rotation, position) pairs rather than 4x4 matrices: fewer
+        operations to trace, compile and differentiate.
+        """
+        rot, pos = mount[:3, :3], mount[:3, 3]
         for k, joint_type in enumerate(self.joint_types):
-            transform = transform @ jnp.asarray(self.joint_origins[k])
-            transform = transform @ _joint_motion(joint_type, jnp.asarray(self.joint_axes[k]), q[k])
-        return transform @ jnp.asarray(self.tail)
+            origin = self.joint_origins[k]
+            pos = pos + rot @ jnp.asarray(origin[:3, 3])
+            if not np.allclose(origin[:3, :3], np.eye(3)):
+                rot = rot @ jnp.asarray(origin[:3, :3])
+            axis = self.joint_axes[k]
+            if joint_type == "prismatic":
+                pos = pos + (rot @ jnp.asarray(axis)) * q[k]
+            else:
+                rot = _rotate_about(rot, axis, q[k])
+        tail = self.tail
+        pos = pos + rot @ jnp.asarray(tail[:3, 3])
+        if not np.allclose(tail[:3, :3], np.eye(3)):
+            rot = rot @ jnp.asarray(tail[:3, :3])
+        return rot, pos
 
     def write_urdf(self, path: Path, mount: np.ndarray, ee_link: str) -> None:
         """Write this robot as a standalone URDF.
@@ -212,19 +235,12 @@ def _fixed_joint_element(name: str, parent: str, child: str, transform: np.ndarr
     return joint
 
 
-def _joint_motion(joint_type: str, axis: Float[Array, 3], value: Float[Array, ""]) -> Float[Array, "4 4"]:
-    if joint_type == "prismatic":
-        return jnp.eye(4).at[:3, 3].set(axis * value)
-    # Rodrigues for a unit axis; always smooth in the angle.
-    k = jnp.array(
-        [
-            [0.0, -axis[2], axis[1]],
-            [axis[2], 0.0, -axis[0]],
-            [-axis[1], axis[0], 0.0],
-        ]
+def _rotate_about(rot: Float[Array, "3 3"], axis: np.ndarray, angle: Float[Array, ""]) -> Float[Array, "3 3"]:
+    """``rot @ R(axis, angle)`` for a constant unit axis (Rodrigues, constant K)."""
+    k = np.array([[0.0, -axis[2], axis[1]], [axis[2], 0.0, -axis[0]], [-axis[1], axis[0], 0.0]])
+    return rot @ (
+        jnp.asarray(np.eye(3)) + jnp.sin(angle) * jnp.asarray(k) + (1.0 - jnp.cos(angle)) * jnp.asarray(k @ k)
     )
-    rot = jnp.eye(3) + jnp.sin(value) * k + (1.0 - jnp.cos(value)) * (k @ k)
-    return jnp.eye(4).at[:3, :3].set(rot)
 
 
 def load_robot_model(

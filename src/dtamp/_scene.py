@@ -137,7 +137,7 @@ class SolverSettings:
     max_iterations: int = 300
     step_tolerance: float = 1e-6
     violation_tolerance: float = 1e-3
-    cost_tolerance: float = 1e-4
+    cost_tolerance: float = 1e-3
     initial_damping: float = 1e-4
     # Initial w_ij; negative means 1 / (number of robots), so that each
     # object's weights sum to one (the paper's 0.5 for two robots).

@@ -51,6 +51,24 @@ class SparseCholesky:
                 backend = "cholespy"
         self.backend = backend
 
+    @staticmethod
+    def _analyze(analyze: Any, matrix: scipy.sparse.csc_matrix) -> Any:
+        """Symbolic analysis once; keep whichever CHOLMOD mode refactors faster.
+
+        The Gauss-Newton matrices here are small and fairly dense (the velocity
+        constraint couples every robot at a segment), where the simplicial
+        factorization often beats the supernodal one; time one of each.
+        """
+        best, best_time = None, np.inf
+        for mode in ("simplicial", "supernodal"):
+            factor = analyze(matrix, mode=mode)
+            start = time.perf_counter()
+            factor.cholesky_inplace(matrix)
+            elapsed = time.perf_counter() - start
+            if elapsed < best_time:
+                best, best_time = factor, elapsed
+        return best
+
     def solve(self, data: np.ndarray, rhs: np.ndarray) -> np.ndarray:
         """Factor the matrix with values ``data`` and solve for ``rhs``.
 
@@ -63,7 +81,7 @@ class SparseCholesky:
             matrix = scipy.sparse.csc_matrix((data, self.rows, self.indptr), shape=(self.size, self.size))
             try:
                 if self._factor is None:
-                    self._factor = analyze(matrix)
+                    self._factor = self._analyze(analyze, matrix)
                 self._factor.cholesky_inplace(matrix)
             except CholmodNotPositiveDefiniteError as exc:
                 raise np.linalg.LinAlgError(str(exc)) from None
@@ -76,7 +94,7 @@ class SparseCholesky:
             )
         except ValueError as exc:
             raise np.linalg.LinAlgError(str(exc)) from None
-        out = np.zeros_like(rhs)
+        out = np.zeros(rhs.shape)
         solver.solve(np.array(rhs, dtype=np.float64, order="C"), out)
         if not np.all(np.isfinite(out)):
             raise np.linalg.LinAlgError("non-finite solution")
@@ -159,11 +177,10 @@ def gauss_newton(
     # Frozen variables: a unit diagonal and no gradient keep them in place.
     frozen_diag = (~free)[np.arange(problem.size)]
 
-    start = time.perf_counter()
-    cost, grad, hess, violations = problem.linearize(x, tuple(mu))
-    problem.cost(x, tuple(mu))
-    compile_s = time.perf_counter() - start
+    compile_s = problem.compile()
     solve_start = time.perf_counter()
+    cost, grad, hess, violations = problem.linearize(x, tuple(mu))
+    objective = problem.cost(x, tuple(mu))[1]
 
     damping = settings.initial_damping
     history: list[IterationRecord] = []
@@ -195,7 +212,7 @@ def gauss_newton(
         alpha, accepted = 1.0, False
         while alpha >= _MIN_STEP_FRACTION:
             trial = x + alpha * step
-            trial_cost, _ = problem.cost(trial, tuple(mu))
+            trial_cost, trial_objective = problem.cost(trial, tuple(mu))
             if np.isfinite(trial_cost) and trial_cost <= cost + _ARMIJO * alpha * slope:
                 accepted = True
                 break
@@ -212,6 +229,7 @@ def gauss_newton(
             iteration += 1
             x = trial
             previous = cost
+            objective = trial_objective
             cost, grad, hess, violations = problem.linearize(x, tuple(mu))
             damping = max(damping / 3.0, 1e-12) if alpha == 1.0 else min(damping * 2.0, _MAX_DAMPING)
             step_norm = float(np.max(np.abs(alpha * step)))
@@ -219,7 +237,7 @@ def gauss_newton(
             record = IterationRecord(
                 iteration=iteration,
                 cost=cost,
-                objective=problem.cost(x, tuple(mu))[1],
+                objective=objective,
                 max_violation=largest,
                 step=step_norm,
                 damping=damping,

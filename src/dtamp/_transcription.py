@@ -15,6 +15,7 @@ per instance and scattered into a sparsity pattern computed once.
 from __future__ import annotations
 
 import dataclasses
+import time
 from collections.abc import Callable, Sequence
 from typing import Any, Literal
 
@@ -208,35 +209,41 @@ class Problem:
         self._analyse()
         self._linearize = jax.jit(_linearize_impl, static_argnums=(0, 5, 6))
         self._cost = jax.jit(_cost_impl, static_argnums=(0,))
+        self._compiled = False
 
     # -- structure ---------------------------------------------------------
     def _analyse(self) -> None:
         n = self.size
-        keys, offsets = [], []
+        # Only the lower triangle of J^T J is stored: CHOLMOD and cholespy
+        # read just that half, and it halves the scatter work.
+        keys, positions, offsets = [], [], []
         total = 0
         for fam in self.families:
             idx = fam.indices.astype(np.int64)
             if len(np.unique(idx[0])) != idx.shape[1]:
                 raise ValueError(f"family {fam.name} gathers a variable twice")
-            rows_k = np.repeat(idx[:, :, None], idx.shape[1], axis=2)
-            cols_k = np.repeat(idx[:, None, :], idx.shape[1], axis=1)
-            keys.append((rows_k * n + cols_k).reshape(-1))
+            rows_k = np.repeat(idx[:, :, None], idx.shape[1], axis=2).reshape(-1)
+            cols_k = np.repeat(idx[:, None, :], idx.shape[1], axis=1).reshape(-1)
+            lower = rows_k >= cols_k
+            positions.append(lower)
+            keys.append(cols_k[lower] * n + rows_k[lower])  # CSC order: column, then row
             offsets.append(total)
-            total += keys[-1].size
+            total += int(lower.sum())
         diag = np.arange(n, dtype=np.int64) * (n + 1)
-        all_keys = np.concatenate([*keys, diag])
-        # CSC order: sort by column, then row.
-        cols = all_keys % n
-        rows = all_keys // n
-        unique, inverse = np.unique(cols * n + rows, return_inverse=True)
+        unique, inverse = np.unique(np.concatenate([*keys, diag]), return_inverse=True)
         self.hessian_rows = (unique % n).astype(np.int32)
         hessian_cols = unique // n
         self.hessian_indptr = np.searchsorted(hessian_cols, np.arange(n + 1)).astype(np.int32)
         self.hessian_nnz = int(unique.size)
         self.diagonal_positions = inverse[total:].astype(np.int32)
-        self._scatter = tuple(
-            jnp.asarray(inverse[off : off + k.size].astype(np.int32)) for off, k in zip(offsets, keys, strict=True)
-        )
+        # Block entries above the diagonal scatter to index nnz, which the
+        # scatter drops (cheaper than gathering the lower half first).
+        targets: list[jax.Array] = []
+        for lower, off in zip(positions, offsets, strict=True):
+            target = np.full(lower.size, self.hessian_nnz, dtype=np.int32)
+            target[lower] = inverse[off : off + int(lower.sum())]
+            targets.append(jnp.asarray(target))
+        self._scatter = tuple(targets)
         self._data = tuple(
             (jnp.asarray(f.indices.astype(np.int32)), jax.tree_util.tree_map(jnp.asarray, f.params))
             for f in self.families
@@ -260,8 +267,24 @@ class Problem:
         return [(f.name, f.kind, f.instances, f.instances * self._family_rows(f)) for f in self.families]
 
     # -- evaluation --------------------------------------------------------
+    def compile(self) -> float:
+        """Compile the linearization and cost kernels; returns the seconds spent.
+
+        Called by the solver before iterating, so that compilation and solving
+        are timed apart. With the persistent cache (:mod:`dtamp._config`) a
+        later process loads the kernels instead of compiling them.
+        """
+        if self._compiled:
+            return 0.0
+        start = time.perf_counter()
+        x, penalty = np.zeros(self.size), (1.0, 1.0)
+        self.linearize(x, penalty)
+        self.cost(x, penalty)
+        self._compiled = True
+        return time.perf_counter() - start
+
     def linearize(self, x: np.ndarray, penalty: tuple[float, float]) -> tuple[float, np.ndarray, np.ndarray, dict]:
-        """Cost ||r||^2, gradient J^T r, data of J^T J (CSC pattern) and violations."""
+        """Cost ||r||^2, gradient J^T r, lower triangle of J^T J (CSC pattern) and violations."""
         cost, grad, hess, raw = self._linearize(
             self._spec, jnp.asarray(x), jnp.asarray(penalty), self._data, self._scatter, self.size, self.hessian_nnz
         )
@@ -341,7 +364,9 @@ def _linearize_impl(spec, x, penalty, data, scatter, size, nnz):
         value, r, jac = _family_terms(residual, kind, weight, x, penalty, idx, params)
         cost = cost + jnp.sum(r * r)
         grad = grad.at[idx].add(jnp.einsum("im,iml->il", r, jac))
-        hess = hess.at[target].add(jnp.einsum("iml,imk->ilk", jac, jac).reshape(-1))
+        # Entries above the diagonal go to index nnz, which the scatter drops.
+        blocks = jnp.einsum("iml,imk->ilk", jac, jac).reshape(-1)
+        hess = hess.at[target].add(blocks, mode="drop")
         if kind == "equality":
             raw.append(jnp.max(jnp.abs(value)))
         elif kind == "inequality":

@@ -21,16 +21,35 @@ def spline_point(local: Float[Array, " k"], dim: int, s: Float[Array, ""], h: fl
     return _hermite.evaluate(local.reshape(4, dim), s, h, xp=jnp)
 
 
+Frame = tuple[Float[Array, "3 3"], Float[Array, "3"]]
+
+
+def object_frame(pose6: Float[Array, 6]) -> Frame:
+    """Object pose vector (position, rotation vector) to (rotation, position)."""
+    return rotvec_to_matrix(pose6[3:]), pose6[:3]
+
+
 def object_matrix(pose6: Float[Array, 6]) -> Float[Array, "4 4"]:
-    """Object pose vector (position, rotation vector) to a 4x4 transform."""
-    return jnp.eye(4).at[:3, :3].set(rotvec_to_matrix(pose6[3:])).at[:3, 3].set(pose6[:3])
+    """Object pose vector to a 4x4 transform (for results, not residuals)."""
+    rot, pos = object_frame(pose6)
+    return jnp.concatenate([jnp.concatenate([rot, pos[:, None]], axis=1), jnp.array([[0.0, 0.0, 0.0, 1.0]])])
 
 
-def pose_features(transform: Float[Array, "4 4"]) -> Float[Array, 9]:
+def compose(first: Frame, second: Frame) -> Frame:
+    """``first * second`` for rigid frames."""
+    return first[0] @ second[0], first[1] + first[0] @ second[1]
+
+
+def invert(frame: Frame) -> Frame:
+    """Inverse of a rigid frame."""
+    rot_t = frame[0].T
+    return rot_t, -rot_t @ frame[1]
+
+
+def pose_features(frame: Frame) -> Float[Array, 9]:
     """Position and two scaled rotation columns: smooth, zero difference iff equal poses."""
-    return jnp.concatenate(
-        [transform[:3, 3], ORIENTATION_LENGTH * transform[:3, 0], ORIENTATION_LENGTH * transform[:3, 2]]
-    )
+    rot, pos = frame
+    return jnp.concatenate([pos, ORIENTATION_LENGTH * rot[:, 0], ORIENTATION_LENGTH * rot[:, 2]])
 
 
 def axis_rotation(axis: Float[Array, 3], angle: Float[Array, ""]) -> Float[Array, "3 3"]:
@@ -39,14 +58,8 @@ def axis_rotation(axis: Float[Array, 3], angle: Float[Array, ""]) -> Float[Array
     return jnp.eye(3) + jnp.sin(angle) * k + (1.0 - jnp.cos(angle)) * (k @ k)
 
 
-def invert_transform(transform: Float[Array, "4 4"]) -> Float[Array, "4 4"]:
-    """Inverse of a rigid transform."""
-    rot_t = transform[:3, :3].T
-    return jnp.eye(4).at[:3, :3].set(rot_t).at[:3, 3].set(-rot_t @ transform[:3, 3])
-
-
 def feature_rate(fn, primal, tangent) -> tuple[Array, Array]:
-    """Features of ``fn(primal)`` and their time derivative along ``tangent``."""
+    """Features of the frame ``fn(primal)`` and their time derivative along ``tangent``."""
     return jax.jvp(lambda v: pose_features(fn(v)), (primal,), (tangent,))
 
 

@@ -8,7 +8,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from dtamp._transcription import ResidualFamily, TranscriptionContext, register_term
-from dtamp.terms._common import object_matrix, pose_features
+from dtamp.terms._common import object_frame, pose_features
 
 
 @register_term("boundary")
@@ -18,14 +18,14 @@ def build(ctx: TranscriptionContext) -> list[ResidualFamily]:
     last = scene.nodes - 1
 
     def object_boundary(local, p):
-        features = pose_features(object_matrix(local[:6]))
+        features = pose_features(object_frame(local[:6]))
         return jnp.concatenate([features - p["target"], local[6:]])
 
     indices, targets, subjects, times = [], [], [], []
     for j, obj in enumerate(scene.objects):
         for node, pose in ((0, obj.start), (last, obj.goal)):
             indices.append(np.concatenate([layout.pose[j][node], layout.pose_rate[j][node]]))
-            targets.append(np.asarray(pose_features(jnp.asarray(pose.matrix()))))
+            targets.append(np.asarray(pose_features((jnp.asarray(pose.rotation), jnp.asarray(pose.position)))))
             subjects.append(obj.name)
             times.append(node * ctx.segment_duration)
     families = [

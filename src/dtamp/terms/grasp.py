@@ -17,10 +17,12 @@ import numpy as np
 from dtamp._scene import ObjectSpec
 from dtamp._transcription import CONSTRAINT_POINTS, ResidualFamily, TranscriptionContext, register_term
 from dtamp.terms._common import (
+    Frame,
     axis_rotation,
+    compose,
     feature_rate,
-    invert_transform,
-    object_matrix,
+    invert,
+    object_frame,
     pose_features,
     spline_point,
 )
@@ -50,16 +52,18 @@ def top_down_theta(obj: ObjectSpec) -> float:
     return float(np.arctan2(-down @ axes[:, 1], down @ axes[:, 2]))
 
 
-def grasp_in_object(delta: jax.Array, theta: jax.Array, axes: jax.Array) -> jax.Array:
-    """4x4 pose of the end effector in the object frame while grasping."""
+def grasp_in_object(delta: jax.Array, theta: jax.Array, axes: jax.Array) -> Frame:
+    """Frame of the end effector in the object frame while grasping."""
     long_axis = axes[:, 0]
-    rot = axis_rotation(long_axis, theta) @ axes
-    return jnp.eye(4).at[:3, :3].set(rot).at[:3, 3].set(delta * long_axis)
+    return axis_rotation(long_axis, theta) @ axes, delta * long_axis
 
 
 def grasp_in_object_np(delta: float, theta: float, obj: ObjectSpec) -> np.ndarray:
-    """NumPy twin of :func:`grasp_in_object` for writing results."""
-    return np.asarray(grasp_in_object(jnp.asarray(delta), jnp.asarray(theta), jnp.asarray(grasp_frame_axes(obj))))
+    """4x4 end-effector pose in the object frame (for writing results)."""
+    rot, pos = grasp_in_object(jnp.asarray(delta), jnp.asarray(theta), jnp.asarray(grasp_frame_axes(obj)))
+    out = np.eye(4)
+    out[:3, :3], out[:3, 3] = np.asarray(rot), np.asarray(pos)
+    return out
 
 
 @register_term("grasp")
@@ -79,8 +83,8 @@ def _position_families(ctx: TranscriptionContext) -> list[ResidualFamily]:
             q, _, _ = spline_point(local[: 4 * dof], dof, p["s"], h)
             pose, _, _ = spline_point(local[4 * dof : 4 * dof + 24], 6, p["s"], h)
             weight, delta, theta = local[-3], local[-2], local[-1]
-            ee = model.forward_kinematics(q, p["mount"])
-            target = object_matrix(pose) @ grasp_in_object(delta, theta, p["axes"])
+            ee = model.forward_kinematics_frame(q, p["mount"])
+            target = compose(object_frame(pose), grasp_in_object(delta, theta, p["axes"]))
             return weight * (pose_features(ee) - pose_features(target))
 
         indices, params, subjects, times = [], {"s": [], "mount": [], "axes": []}, [], []
@@ -126,7 +130,7 @@ def _velocity_family(ctx: TranscriptionContext) -> ResidualFamily:
 
     def residual(local, p):
         pose, pose_rate, _ = spline_point(local[:24], 6, p["s"], h)
-        _, object_rate = feature_rate(object_matrix, pose, pose_rate)
+        _, object_rate = feature_rate(object_frame, pose, pose_rate)
         carried = jnp.zeros(9)
         offset = 24
         for group, (count, width), mounts in zip(groups, group_sizes, p["mounts"], strict=True):
@@ -137,8 +141,8 @@ def _velocity_family(ctx: TranscriptionContext) -> ResidualFamily:
             def robot_rate(row, mount, dof=dof, model=model):
                 q, qd, _ = spline_point(row[: 4 * dof], dof, p["s"], h)
                 weight, delta, theta = row[-3], row[-2], row[-1]
-                object_in_ee = invert_transform(grasp_in_object(delta, theta, p["axes"]))
-                _, rate = feature_rate(lambda v: model.forward_kinematics(v, mount) @ object_in_ee, q, qd)
+                object_in_ee = invert(grasp_in_object(delta, theta, p["axes"]))
+                _, rate = feature_rate(lambda v: compose(model.forward_kinematics_frame(v, mount), object_in_ee), q, qd)
                 return weight * rate
 
             carried = carried + jnp.sum(jax.vmap(robot_rate)(block, mounts), axis=0)

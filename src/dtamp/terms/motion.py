@@ -55,7 +55,7 @@ def build(ctx: TranscriptionContext) -> list[ResidualFamily]:
 
         def ee_velocity(local, p, dof=dof, model=model):
             q, qd, _ = spline_point(local, dof, p["s"], h)
-            _, rate = jax.jvp(lambda v: model.forward_kinematics(v, p["mount"])[:3, 3], (q,), (qd,))
+            _, rate = jax.jvp(lambda v: model.forward_kinematics_frame(v, p["mount"])[1], (q,), (qd,))
             return p["scale"] * rate
 
         common = {"indices": np.array(indices), "subjects": tuple(subjects), "times": np.array(times)}
