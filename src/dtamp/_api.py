@@ -57,7 +57,8 @@ def solve(
             frozen=warmup_mask(problem),
         )
         if warmup.status in ("interrupted", "time_limit"):
-            return Result(scene, problem, x0, dataclasses.replace(warmup, converged=False))
+            interrupted = dataclasses.replace(warmup, converged=False, warmup_iterations=warmup.iterations)
+            return Result(scene, problem, x0, interrupted)
     x, report = gauss_newton(problem, x0, settings, scene.penalty, progress=progress, should_stop=should_stop)
     if warmup is not None:
         report = _merge(warmup, report)

@@ -55,6 +55,7 @@ class Pose:
 
     position: np.ndarray
     rotation: np.ndarray
+    given_as: str = "rpy"  # which key the rotation came from, for error messages
 
     def matrix(self) -> np.ndarray:
         """The 4x4 homogeneous transform."""
@@ -118,8 +119,9 @@ class ObjectiveWeights:
 class PenaltySettings:
     """Penalty weights: quadratic for equalities, cubic for inequalities.
 
-    When the solve converges with a violation above tolerance the weights are
-    multiplied by ``growth`` (up to ``max``) and the solve continues.
+    When the iterate is stationary with a violation above tolerance both
+    weights are multiplied by ``growth`` and the solve continues, until the
+    equality weight would pass ``max``.
     """
 
     equality: float = 1e3
@@ -165,7 +167,6 @@ class Scene:
     objective: ObjectiveWeights
     penalty: PenaltySettings
     solver: SolverSettings
-    evaluation_points: int = 3
 
     @property
     def segments(self) -> int:
@@ -252,8 +253,8 @@ class _Reader:
                 raise self.fail(
                     _join(field, "quaternion"), f"must be a unit quaternion [w, x, y, z], its norm is {norm:.6g}"
                 )
-            rotation = quat_to_matrix_np(quat / norm)
-        elif "rpy" in node:
+            return Pose(position=position, rotation=quat_to_matrix_np(quat / norm), given_as="quaternion")
+        if "rpy" in node:
             rotation = rpy_to_matrix_np(self.vector(node["rpy"], _join(field, "rpy"), 3))
         else:
             rotation = np.eye(3)
@@ -386,8 +387,14 @@ def _read_dataclass(reader: _Reader, node: Any, field: str, cls: type) -> Any:
         raise reader.fail(_join(field, "object_init"), "must be 'hold_then_goal' or 'linear'")
     if cls is SolverSettings and result.initial_weight > 1.0:
         raise reader.fail(_join(field, "initial_weight"), "must be <= 1 (negative: 1 / number of robots)")
-    if cls is PenaltySettings and (result.equality <= 0 or result.inequality <= 0 or result.growth < 1):
-        raise reader.fail(field, "penalty weights must be > 0 and growth >= 1")
+    if cls is PenaltySettings:
+        for key in ("equality", "inequality"):
+            if getattr(result, key) <= 0:
+                raise reader.fail(_join(field, key), f"must be > 0, got {getattr(result, key):g}")
+        if result.growth <= 1:
+            raise reader.fail(_join(field, "growth"), f"must be > 1, got {result.growth:g}")
+        if result.max < result.equality:
+            raise reader.fail(_join(field, "max"), f"must be >= equality ({result.equality:g}), got {result.max:g}")
     return result
 
 
@@ -452,7 +459,8 @@ def _check_resting_poses(reader: _Reader, scene: Scene) -> None:
             face = resting_face(pose.rotation)
             if face is None:
                 raise reader.fail(
-                    _join(field, "rpy"), "the object must rest with a face down (rotate by multiples of 90 degrees)"
+                    _join(field, pose.given_as),
+                    "the object must rest with a face down (rotate by multiples of 90 degrees)",
                 )
             axis, _sign = face
             height = surface_height_np(scene.surfaces, pose.position[:2])

@@ -171,11 +171,15 @@ def gauss_newton(
     """
     x = np.array(x0, dtype=float)
     mu = np.array([penalty.equality, penalty.inequality], dtype=float)
-    mu_max = penalty.max
     chol = SparseCholesky(problem.hessian_indptr, problem.hessian_rows, problem.size, backend)
     free = np.ones(problem.size, dtype=bool) if frozen is None else ~np.asarray(frozen, dtype=bool)
-    # Frozen variables: a unit diagonal and no gradient keep them in place.
-    frozen_diag = (~free)[np.arange(problem.size)]
+    # Frozen variables (the warm-up stage) get no gradient and one extra unit
+    # of damping, keep their coupling in J^T J, and their part of the step is
+    # discarded. The free part is then a Schur-complement step that assumes
+    # the frozen variables would follow; on the chain scenes this reached the
+    # right assignments where the exactly reduced step (rows and columns of
+    # frozen variables removed) let far robots' weights collapse.
+    frozen_diagonal = problem.diagonal_positions[~free]
 
     compile_s = problem.compile()
     solve_start = time.perf_counter()
@@ -197,7 +201,8 @@ def gauss_newton(
             break
         grad_free = np.where(free, grad, 0.0)
         data = hess.copy()
-        data[problem.diagonal_positions] += damping + np.where(frozen_diag, 1.0, 0.0)
+        data[problem.diagonal_positions] += damping
+        data[frozen_diagonal] += 1.0
         try:
             step = -chol.solve(data, grad_free)
         except np.linalg.LinAlgError:
@@ -254,10 +259,10 @@ def gauss_newton(
             if largest <= settings.violation_tolerance:
                 converged, status = True, "converged"
                 break
-            if mu[0] >= mu_max:
+            if mu[0] * penalty.growth > penalty.max * (1 + 1e-12):
                 status = "constraints_not_satisfied"
                 break
-            mu = np.minimum(mu * penalty.growth, mu_max)
+            mu = mu * penalty.growth
             damping = max(damping, settings.initial_damping)
             failures = 0
             cost, grad, hess, violations = problem.linearize(x, tuple(mu))

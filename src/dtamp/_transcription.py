@@ -411,7 +411,10 @@ def build_problem(scene: Scene, extra_terms: Sequence[TermBuilder] = ()) -> Prob
 
 
 def initial_guess(problem: Problem) -> np.ndarray:
-    """Initialization of section V: robots at rest, weights 0.5, objects per setting.
+    """Initialization of section V: robots at rest, weights 1/M, objects per setting.
+
+    The weights start at ``solver.initial_weight``, by default 1/M for M
+    robots (the paper's 0.5 for two), so that each object's weights sum to one.
 
     ``hold_then_goal`` keeps each object at its start pose on every node but
     the last, which is at the goal (experiment V-A); ``linear`` interpolates

@@ -3,8 +3,9 @@
 Grasp model (section IV): the end effector's approach axis (its z) is
 perpendicular to the object's long axis, its x axis is along the long axis,
 the grasp centre slides ``delta`` along the long axis from the object centre
-and the gripper turns by ``theta`` about it. At ``theta = 0`` the gripper
-approaches along the object's next axis after the long one (local +y for a
+and the gripper turns by ``theta`` about it. At ``theta = 0`` the end
+effector's y axis is the object's axis ``(l + 1) mod 3`` and its approach
+axis z the object's axis ``(l + 2) mod 3`` for long axis ``l`` (local +y for a
 block whose long axis is z).
 """
 
