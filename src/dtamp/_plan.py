@@ -206,7 +206,9 @@ class Result:
         for i, robot in enumerate(scene.robots):
             q, _, _ = self.joint_trajectory(i, times)
             mount = jnp.asarray(robot.mount.matrix())
-            ee = np.asarray(jax.vmap(lambda v, model=robot.model: model.forward_kinematics(v, mount))(jnp.asarray(q)))
+            ee = np.asarray(
+                jax.vmap(lambda v, model=robot.model, mount=mount: model.forward_kinematics(v, mount))(jnp.asarray(q))
+            )
             robots.append(
                 {
                     "name": robot.name,

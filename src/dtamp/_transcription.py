@@ -249,12 +249,14 @@ class Problem:
             for f in self.families
         )
         self._spec = tuple((f.residual, f.kind, float(f.weight)) for f in self.families)
-        self.rows = int(sum(f.instances * self._family_rows(f) for f in self.families))
+        self._rows_per_instance = {id(f): self._family_rows(f) for f in self.families}
+        self.rows = int(sum(f.instances * self._rows_per_instance[id(f)] for f in self.families))
 
     @staticmethod
     def _family_rows(fam: ResidualFamily) -> int:
-        local = jnp.zeros(fam.indices.shape[1])
-        one = jax.tree_util.tree_map(lambda a: jnp.asarray(a)[0], fam.params)
+        # Shapes only (NumPy slices, no device work): this runs at build time.
+        local = jax.ShapeDtypeStruct((fam.indices.shape[1],), jnp.float64)
+        one = jax.tree_util.tree_map(lambda a: jax.ShapeDtypeStruct(np.shape(a)[1:], np.asarray(a).dtype), fam.params)
         return int(jax.eval_shape(fam.residual, local, one).shape[0])
 
     @property
@@ -264,7 +266,7 @@ class Problem:
 
     def counts(self) -> list[tuple[str, str, int, int]]:
         """(name, kind, instances, rows) for every family."""
-        return [(f.name, f.kind, f.instances, f.instances * self._family_rows(f)) for f in self.families]
+        return [(f.name, f.kind, f.instances, f.instances * self._rows_per_instance[id(f)]) for f in self.families]
 
     # -- evaluation --------------------------------------------------------
     def compile(self) -> float:

@@ -80,8 +80,7 @@ def _run_solve(scene, out: Path | None, quiet: bool, time_limit: float | None, f
     from dtamp._api import solve
 
     if out is not None and out.exists() and any(out.iterdir()) and not force:
-        if (out / "result.json").exists() or any(out.iterdir()):
-            return _error(f"{out} exists and is not empty; pass --force to overwrite it")
+        return _error(f"{out} exists and is not empty; pass --force to overwrite it")
     interrupted = {"flag": False}
 
     def on_sigint(signum, frame):  # noqa: ARG001
@@ -112,9 +111,9 @@ def _run_solve(scene, out: Path | None, quiet: bool, time_limit: float | None, f
     else:
         print("NO VALID PLAN: the solve did not reach a feasible solution.", file=sys.stderr)
         for detail in result.problem.violation_details(result.x)[:5]:
+            when = "" if detail["t"] is None else f"t = {detail['t']:6.2f} s"
             print(
-                f"  {detail['family']:<16} {detail['subject']:<24} t = {detail['t'] if detail['t'] is not None else 0:6.2f} s"
-                f"  violation {detail['amount']:.3g}",
+                f"  {detail['family']:<16} {detail['subject']:<24} {when:<12}  violation {detail['amount']:.3g}",
                 file=sys.stderr,
             )
     if out is not None:
