@@ -15,6 +15,7 @@ per instance and scattered into a sparsity pattern computed once.
 from __future__ import annotations
 
 import dataclasses
+import functools
 import time
 from collections.abc import Callable, Sequence
 from typing import Any, Literal
@@ -23,6 +24,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from dtamp import _kernel_cache
 from dtamp._geometry import RESTING_ORIENTATIONS, resting_index, surface_height_params
 from dtamp._robot import RobotModel
 from dtamp._rotations import matrix_to_rotvec_np
@@ -207,8 +209,10 @@ class Problem:
         self.families = tuple(f for f in families if f.instances > 0)
         self.size = self.layout.size
         self._analyse()
-        self._linearize = jax.jit(_linearize_impl, static_argnums=(0, 5, 6))
-        self._cost = jax.jit(_cost_impl, static_argnums=(0,))
+        self._linearize: Callable[..., Any] = jax.jit(
+            functools.partial(_linearize_impl, self._spec, size=self.size, nnz=self.hessian_nnz)
+        )
+        self._cost: Callable[..., Any] = jax.jit(functools.partial(_cost_impl, self._spec))
         self._compiled = False
 
     # -- structure ---------------------------------------------------------
@@ -279,22 +283,55 @@ class Problem:
         if self._compiled:
             return 0.0
         start = time.perf_counter()
-        x, penalty = np.zeros(self.size), (1.0, 1.0)
-        self.linearize(x, penalty)
-        self.cost(x, penalty)
+        x, penalty = jnp.zeros(self.size), jnp.ones(2)
+        loaded = _kernel_cache.load_or_export(
+            self._kernel_key(),
+            {
+                "linearize": (self._linearize, (x, penalty, self._data, self._scatter)),
+                "cost": (self._cost, (x, penalty, self._data)),
+            },
+        )
+        if loaded is not None:
+            self._linearize, self._cost = jax.jit(loaded["linearize"]), jax.jit(loaded["cost"])
+        self.linearize(np.zeros(self.size), (1.0, 1.0))
+        self.cost(np.zeros(self.size), (1.0, 1.0))
         self._compiled = True
         return time.perf_counter() - start
 
+    def _kernel_key(self) -> str | None:
+        """Identity of the compiled kernels, or None when it cannot be known.
+
+        The kernels depend on the residual code, the family structure and the
+        constants the built-in terms bake in (segment duration, surfaces,
+        robot chains). User terms may close over anything, so problems with
+        them are not cached this way (JAX's own cache still applies).
+        """
+        if not all(getattr(f.residual, "__module__", "").startswith("dtamp.terms") for f in self.families):
+            return None
+        ctx = self.context
+        parts: list[Any] = [
+            ctx.segment_duration,
+            {k: np.asarray(v).tolist() for k, v in ctx.surfaces.items()},
+            [(g.model.signature(), len(g.robots)) for g in ctx.groups],
+            len(self.scene.robots),
+            self.size,
+            self.hessian_nnz,
+        ]
+        for fam, (idx, params) in zip(self.families, self._data, strict=True):
+            leaves = [(tuple(a.shape), str(a.dtype)) for a in jax.tree_util.tree_leaves(params)]
+            parts.append(
+                (fam.name, fam.kind, fam.weight, tuple(idx.shape), str(jax.tree_util.tree_structure(params)), leaves)
+            )
+        return _kernel_cache.digest(repr(parts))
+
     def linearize(self, x: np.ndarray, penalty: tuple[float, float]) -> tuple[float, np.ndarray, np.ndarray, dict]:
         """Cost ||r||^2, gradient J^T r, lower triangle of J^T J (CSC pattern) and violations."""
-        cost, grad, hess, raw = self._linearize(
-            self._spec, jnp.asarray(x), jnp.asarray(penalty), self._data, self._scatter, self.size, self.hessian_nnz
-        )
+        cost, grad, hess, raw = self._linearize(jnp.asarray(x), jnp.asarray(penalty), self._data, self._scatter)
         return float(cost), np.asarray(grad), np.asarray(hess), self._violations(raw)
 
     def cost(self, x: np.ndarray, penalty: tuple[float, float]) -> tuple[float, float]:
         """(total cost, objective part) at x."""
-        total, objective = self._cost(self._spec, jnp.asarray(x), jnp.asarray(penalty), self._data)
+        total, objective = self._cost(jnp.asarray(x), jnp.asarray(penalty), self._data)
         return float(total), float(objective)
 
     def residuals(self, x: np.ndarray) -> dict[str, np.ndarray]:

@@ -1,0 +1,54 @@
+"""The exported-kernel cache: a second problem of the same structure loads, a different one does not."""
+
+import numpy as np
+
+import dtamp
+from dtamp import _kernel_cache
+
+from .conftest import SCENES
+
+
+def test_exported_kernels_are_reused_and_agree(tmp_path, monkeypatch):
+    monkeypatch.setenv("DTAMP_CACHE_DIR", str(tmp_path / "jax"))
+    scene = dtamp.load_scene(SCENES / "paper" / "chain_1.yaml")
+    first = dtamp.build_problem(scene)
+    first.compile()
+    stored = sorted(p.name for p in (tmp_path / "jax" / "dtamp-kernels").iterdir())
+    assert len(stored) == 2 and all(name.endswith(".bin") for name in stored)
+
+    second = dtamp.build_problem(scene)
+    assert second._kernel_key() == first._kernel_key()
+    second.compile()
+    assert sorted(p.name for p in (tmp_path / "jax" / "dtamp-kernels").iterdir()) == stored  # loaded, not re-exported
+    x = np.random.default_rng(0).normal(0.0, 0.1, first.size)
+    a, b = first.linearize(x, (1e3, 1e6)), second.linearize(x, (1e3, 1e6))
+    np.testing.assert_allclose(a[0], b[0])
+    np.testing.assert_allclose(a[2], b[2])
+    assert first.cost(x, (1e3, 1e6)) == second.cost(x, (1e3, 1e6))
+
+
+def test_key_changes_with_baked_constants():
+    scene = dtamp.load_scene(SCENES / "paper" / "chain_1.yaml")
+    base = dtamp.build_problem(scene)._kernel_key()
+    assert dtamp.build_problem(scene.replace(horizon=7.0))._kernel_key() != base  # segment duration is baked in
+    moved = dtamp.load_scene(SCENES / "paper" / "chain_2.yaml")
+    assert dtamp.build_problem(moved)._kernel_key() != base
+
+
+def test_user_terms_are_not_cached():
+    scene = dtamp.load_scene(SCENES / "paper" / "chain_1.yaml")
+
+    def extra(ctx):
+        fam = next(f for f in dtamp.build_problem(scene).families if f.name == "capacity")
+        return [
+            dtamp.ResidualFamily(
+                name="mine",
+                kind="objective",
+                residual=lambda local, p: local * 1.0,
+                indices=fam.indices,
+                params=fam.params,
+            )
+        ]
+
+    assert dtamp.build_problem(scene, [extra])._kernel_key() is None
+    assert _kernel_cache.load_or_export(None, {}) is None
