@@ -220,10 +220,14 @@ class Problem:
         n = self.size
         # Only the lower triangle of J^T J is stored: CHOLMOD and cholespy
         # read just that half, and it halves the scatter work.
+        # Consecutive instances that gather the same variables (the three
+        # points of one segment) are summed before scattering: one block of
+        # J^T J per run instead of one per instance.
+        self._runs = tuple(_run_length(f.indices) for f in self.families)
         keys, positions, offsets = [], [], []
         total = 0
-        for fam in self.families:
-            idx = fam.indices.astype(np.int64)
+        for fam, run in zip(self.families, self._runs, strict=True):
+            idx = fam.indices.astype(np.int64)[::run]
             if len(np.unique(idx[0])) != idx.shape[1]:
                 raise ValueError(f"family {fam.name} gathers a variable twice")
             rows_k = np.repeat(idx[:, :, None], idx.shape[1], axis=2).reshape(-1)
@@ -247,12 +251,17 @@ class Problem:
             target = np.full(lower.size, self.hessian_nnz, dtype=np.int32)
             target[lower] = inverse[off : off + int(lower.sum())]
             targets.append(jnp.asarray(target))
-        self._scatter = tuple(targets)
+        self._scatter = tuple(
+            (jnp.asarray(f.indices[::run].astype(np.int32)), target)
+            for f, run, target in zip(self.families, self._runs, targets, strict=True)
+        )
         self._data = tuple(
             (jnp.asarray(f.indices.astype(np.int32)), jax.tree_util.tree_map(jnp.asarray, f.params))
             for f in self.families
         )
-        self._spec = tuple((f.residual, f.kind, float(f.weight)) for f in self.families)
+        self._spec = tuple(
+            (f.residual, f.kind, float(f.weight), run) for f, run in zip(self.families, self._runs, strict=True)
+        )
         self._rows_per_instance = {id(f): self._family_rows(f) for f in self.families}
         self.rows = int(sum(f.instances * self._rows_per_instance[id(f)] for f in self.families))
 
@@ -399,10 +408,14 @@ def _linearize_impl(spec, x, penalty, data, scatter, size, nnz):
     grad = jnp.zeros(size)
     hess = jnp.zeros(nnz)
     raw = []
-    for (residual, kind, weight), (idx, params), target in zip(spec, data, scatter, strict=True):
+    for (residual, kind, weight, run), (idx, params), (run_idx, target) in zip(spec, data, scatter, strict=True):
         value, r, jac = _family_terms(residual, kind, weight, x, penalty, idx, params)
         cost = cost + jnp.sum(r * r)
-        grad = grad.at[idx].add(jnp.einsum("im,iml->il", r, jac))
+        # Stack the rows of each run of instances that share their variables.
+        runs, local = run_idx.shape
+        r = r.reshape(runs, -1)
+        jac = jac.reshape(runs, -1, local)
+        grad = grad.at[run_idx].add(jnp.einsum("im,iml->il", r, jac))
         # Entries above the diagonal go to index nnz, which the scatter drops.
         blocks = jnp.einsum("iml,imk->ilk", jac, jac).reshape(-1)
         hess = hess.at[target].add(blocks, mode="drop")
@@ -418,7 +431,7 @@ def _linearize_impl(spec, x, penalty, data, scatter, size, nnz):
 def _cost_impl(spec, x, penalty, data):
     total = jnp.zeros(())
     objective = jnp.zeros(())
-    for (residual, kind, weight), (idx, params) in zip(spec, data, strict=True):
+    for (residual, kind, weight, _), (idx, params) in zip(spec, data, strict=True):
         value = jax.vmap(residual)(x[idx], params)
         if kind == "objective":
             part = weight * jnp.sum(value * value)
@@ -429,6 +442,17 @@ def _cost_impl(spec, x, penalty, data):
             part = weight * penalty[1] * jnp.sum(jnp.maximum(0.0, -value) ** 3)
         total = total + part
     return total, objective
+
+
+def _run_length(indices: np.ndarray) -> int:
+    """Largest c in (3, 2) such that instances come in runs of c identical index rows, else 1."""
+    count = indices.shape[0]
+    for run in (3, 2):
+        if count % run == 0:
+            grouped = indices.reshape(count // run, run, -1)
+            if np.array_equal(grouped, np.broadcast_to(grouped[:, :1], grouped.shape)):
+                return run
+    return 1
 
 
 def build_problem(scene: Scene, extra_terms: Sequence[TermBuilder] = ()) -> Problem:
