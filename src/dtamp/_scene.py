@@ -128,7 +128,7 @@ class PenaltySettings:
     # Cubic: a violation v costs inequality * v^3, so matching an equality
     # violation of 1e-3 needs a weight 1e3 times larger.
     inequality: float = 1e6
-    growth: float = 10.0
+    growth: float = 3.0
     max: float = 1e9
 
 
@@ -149,7 +149,7 @@ class SolverSettings:
     # Iterations run first with object trajectories (and, if set, the
     # weights) frozen, so that robots move towards the objects' initial paths
     # before any weight may collapse (the two-stage initialization of V-B).
-    warmup_iterations: int = 10
+    warmup_iterations: int = 15
     warmup_freeze_weights: bool = True
 
 
