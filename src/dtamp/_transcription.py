@@ -259,9 +259,7 @@ class Problem:
             (jnp.asarray(f.indices.astype(np.int32)), jax.tree_util.tree_map(jnp.asarray, f.params))
             for f in self.families
         )
-        self._spec = tuple(
-            (f.residual, f.kind, float(f.weight), run) for f, run in zip(self.families, self._runs, strict=True)
-        )
+        self._spec = tuple((f.residual, f.kind, float(f.weight)) for f in self.families)
         self._rows_per_instance = {id(f): self._family_rows(f) for f in self.families}
         self.rows = int(sum(f.instances * self._rows_per_instance[id(f)] for f in self.families))
 
@@ -408,7 +406,7 @@ def _linearize_impl(spec, x, penalty, data, scatter, size, nnz):
     grad = jnp.zeros(size)
     hess = jnp.zeros(nnz)
     raw = []
-    for (residual, kind, weight, run), (idx, params), (run_idx, target) in zip(spec, data, scatter, strict=True):
+    for (residual, kind, weight), (idx, params), (run_idx, target) in zip(spec, data, scatter, strict=True):
         value, r, jac = _family_terms(residual, kind, weight, x, penalty, idx, params)
         cost = cost + jnp.sum(r * r)
         # Stack the rows of each run of instances that share their variables.
@@ -431,7 +429,7 @@ def _linearize_impl(spec, x, penalty, data, scatter, size, nnz):
 def _cost_impl(spec, x, penalty, data):
     total = jnp.zeros(())
     objective = jnp.zeros(())
-    for (residual, kind, weight, _), (idx, params) in zip(spec, data, strict=True):
+    for (residual, kind, weight), (idx, params) in zip(spec, data, strict=True):
         value = jax.vmap(residual)(x[idx], params)
         if kind == "objective":
             part = weight * jnp.sum(value * value)
