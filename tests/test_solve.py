@@ -115,3 +115,18 @@ def test_checker_detects_a_broken_plan(solved, tmp_path):
     data["robots"][0]["q"][mid][2] = 4.0
     (broken / "result.json").write_text(json.dumps(data))
     assert "limits" in {f.check for f in check_result(broken).failures}
+
+
+def test_same_scene_same_solution():
+    """Solving twice gives bit-identical iterates (no timing-dependent choices)."""
+    import dtamp
+
+    from .conftest import SCENES
+
+    scene = dtamp.load_scene(SCENES / "paper" / "chain_1.yaml")
+    problem = dtamp.build_problem(scene)
+    first = dtamp.solve(scene, problem=problem)
+    second = dtamp.solve(scene, problem=problem)
+    assert first.converged
+    np.testing.assert_array_equal(first.x, second.x)
+    assert [e.to_dict() for e in first.events] == [e.to_dict() for e in second.events]
