@@ -76,6 +76,19 @@ CASES = [
     ),
     ("not face down", _set(["objects", 0, "start", "rpy"], [0.3, 0, 0]), "objects[0].start.rpy", "face down"),
     ("empty robots", _set(["robots"], []), "robots", "non-empty list"),
+    (
+        "unreachable goal",
+        _set(["objects", 0, "goal", "position"], [5.0, 0.45, 0.03]),
+        "objects[0].goal.position",
+        "no robot can reach object 'block'",
+    ),
+    ("bad penalty growth", _set(["penalty"], {"growth": 1.0}), "penalty.growth", "must be > 1"),
+    (
+        "unknown solver key",
+        _set(["solver"], {"max_iteration": 3}),
+        "solver.max_iteration",
+        "did you mean 'max_iterations'",
+    ),
 ]
 
 

@@ -131,6 +131,21 @@ class RobotModel:
         """Number of actuated joints."""
         return len(self.joint_names)
 
+    def reach(self) -> float:
+        """Upper bound on the distance from the root link to the end effector (m).
+
+        The sum of the lengths of every fixed offset along the chain, gripper
+        included; prismatic joints add their largest travel.
+        """
+        total = float(np.linalg.norm(self.tail[:3, 3]))
+        for origin, joint_type, lo, hi in zip(
+            self.joint_origins, self.joint_types, self.lower, self.upper, strict=True
+        ):
+            total += float(np.linalg.norm(origin[:3, 3]))
+            if joint_type == "prismatic":
+                total += float(max(abs(lo), abs(hi)))
+        return total
+
     def signature(self) -> tuple:
         """Hashable description of the chain; equal chains share compiled code."""
         return (

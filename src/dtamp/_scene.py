@@ -146,6 +146,9 @@ class SolverSettings:
     initial_weight: float = -1.0
     object_init: str = "linear"  # or "hold_then_goal"
     fix_robot_start: bool = True
+    # Reject scenes whose start or goal poses no robot can reach (a quick
+    # upper bound on each arm's reach, see RobotModel.reach).
+    check_reachability: bool = True
     # Iterations run first with object trajectories (and, if set, the
     # weights) frozen, so that robots move towards the objects' initial paths
     # before any weight may collapse (the two-stage initialization of V-B).
@@ -445,6 +448,8 @@ def parse_scene(document: Any, file: str = "<string>", base_dir: Path | None = N
         solver=_read_dataclass(reader, doc.get("solver", {}), "solver", SolverSettings),
     )
     _check_resting_poses(reader, scene)
+    if scene.solver.check_reachability:
+        _check_reachability(reader, scene)
     return scene
 
 
@@ -470,6 +475,32 @@ def _check_resting_poses(reader: _Reader, scene: Scene) -> None:
                     _join(field, "position"),
                     f"z = {pose.position[2]:.4g} does not rest on the surface below (expected z = {expected:.4g}: "
                     f"surface at {height:.4g} plus half the object's height {0.5 * obj.size[axis]:.4g})",
+                )
+
+
+def _check_reachability(reader: _Reader, scene: Scene) -> None:
+    """Every start and goal must lie within some robot's reach.
+
+    The reach is an upper bound (the sum of the chain's link offsets plus the
+    gripper), so a rejected pose is unreachable for certain; an accepted one
+    may still be hard to reach.
+    """
+    for k, obj in enumerate(scene.objects):
+        slack = 0.5 * float(np.max(obj.size))  # the grasp may slide along the long axis
+        for which in ("start", "goal"):
+            position = getattr(obj, which).position
+            distances = [
+                float(np.linalg.norm(position - robot.mount.position)) - robot.model.reach() for robot in scene.robots
+            ]
+            nearest = int(np.argmin(distances))
+            if distances[nearest] > slack:
+                robot = scene.robots[nearest]
+                gap = float(np.linalg.norm(position - robot.mount.position))
+                raise reader.fail(
+                    f"objects[{k}].{which}.position",
+                    f"no robot can reach object '{obj.name}' there: the nearest robot, '{robot.name}', is "
+                    f"{gap:.2f} m away and reaches at most {robot.model.reach():.2f} m "
+                    "(set solver.check_reachability: false to solve anyway)",
                 )
 
 

@@ -81,6 +81,7 @@ def _run_solve(scene, out: Path | None, quiet: bool, time_limit: float | None, f
 
     if out is not None and out.exists() and any(out.iterdir()) and not force:
         return _error(f"{out} exists and is not empty; pass --force to overwrite it")
+    earlier = out is not None and (out / "result.json").exists()
     interrupted = {"flag": False}
 
     def on_sigint(signum, frame):  # noqa: ARG001
@@ -117,7 +118,11 @@ def _run_solve(scene, out: Path | None, quiet: bool, time_limit: float | None, f
                 file=sys.stderr,
             )
     if out is not None:
-        path = result.save(out)
+        target = out
+        if result.report.status in ("interrupted", "time_limit") and earlier:
+            # A stopped solve never replaces a finished one: keep it beside.
+            target = out / "interrupted"
+        path = result.save(target)
         print(f"wrote {path}", file=sys.stderr)
     if result.report.status == "interrupted":
         return EXIT_INTERRUPTED

@@ -1,0 +1,95 @@
+"""Honest failures: unsolvable scenes, interrupts, time limits."""
+
+import json
+import os
+import signal
+import subprocess
+import sys
+
+import yaml
+
+from .conftest import SCENES
+
+
+def _unreachable_scene(tmp_path):
+    doc = yaml.safe_load((SCENES / "paper" / "chain_1.yaml").read_text())
+    doc["objects"][0]["goal"]["position"] = [3.0, 0.45, 0.03]  # 3 m from the only arm
+    doc.setdefault("solver", {})["max_iterations"] = 60
+    path = tmp_path / "unreachable.yaml"
+    path.write_text(yaml.safe_dump(doc))
+    return path, doc
+
+
+def _dtamp(*args, **kwargs):
+    return subprocess.run([sys.executable, "-m", "dtamp.cli", *args], capture_output=True, text=True, **kwargs)
+
+
+def test_unreachable_goal_is_rejected_by_validation(tmp_path):
+    path, _ = _unreachable_scene(tmp_path)
+    proc = _dtamp("solve", str(path), timeout=300)
+    assert proc.returncode == 2
+    assert "objects[0].goal.position" in proc.stderr and "no robot can reach object 'block'" in proc.stderr
+    assert "ur5_1" in proc.stderr and "Traceback" not in proc.stderr
+
+
+def test_unsolvable_scene_fails_honestly(tmp_path):
+    path, doc = _unreachable_scene(tmp_path)
+    doc["solver"]["check_reachability"] = False
+    path.write_text(yaml.safe_dump(doc))
+    out = tmp_path / "out"
+    proc = _dtamp("solve", str(path), "--out", str(out), timeout=600)
+    assert proc.returncode == 1, proc.stderr
+    assert "NO VALID PLAN" in proc.stderr
+    assert "plan:" not in proc.stdout
+    data = json.loads((out / "result.json").read_text())
+    assert data["converged"] is False and data["valid"] is False
+    assert data["violations"], "a failed solve lists its violations"
+    amounts = [v["amount"] for v in data["violations"]]
+    assert amounts == sorted(amounts, reverse=True)
+    assert max(amounts) > data["solver"]["tolerance"]
+    assert any("block" in v["subject"] for v in data["violations"])
+
+
+def test_sigint_keeps_earlier_result_and_writes_interrupted_iterate(tmp_path):
+    out = tmp_path / "out"
+    out.mkdir()
+    earlier = '{"earlier": true}\n'
+    (out / "result.json").write_text(earlier)
+    env = dict(os.environ, PYTHONUNBUFFERED="1")
+    proc = subprocess.Popen(
+        [
+            sys.executable,
+            "-m",
+            "dtamp.cli",
+            "solve",
+            str(SCENES / "paper" / "chain_5.yaml"),
+            "--out",
+            str(out),
+            "--force",
+        ],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+        env=env,
+    )
+    assert proc.stderr is not None
+    for line in proc.stderr:  # wait until it is iterating
+        if "iter" in line:
+            break
+    proc.send_signal(signal.SIGINT)
+    _, rest = proc.communicate(timeout=60)
+    assert proc.returncode == 130, rest
+    assert (out / "result.json").read_text() == earlier  # untouched
+    data = json.loads((out / "interrupted" / "result.json").read_text())
+    assert data["converged"] is False and data["solver"]["status"] == "interrupted"
+    assert data["solver"]["iterations"] >= 1
+
+
+def test_time_limit_ends_the_solve_with_the_best_iterate(tmp_path):
+    out = tmp_path / "out"
+    proc = _dtamp(
+        "solve", str(SCENES / "paper" / "chain_3.yaml"), "--out", str(out), "--time-limit", "0.05", timeout=600
+    )
+    assert proc.returncode == 1
+    data = json.loads((out / "result.json").read_text())
+    assert data["solver"]["status"] == "time_limit" and data["converged"] is False
