@@ -93,3 +93,45 @@ def test_time_limit_ends_the_solve_with_the_best_iterate(tmp_path):
     assert proc.returncode == 1
     data = json.loads((out / "result.json").read_text())
     assert data["solver"]["status"] == "time_limit" and data["converged"] is False
+
+
+def test_non_finite_trial_steps_never_reach_the_iterate():
+    """A term that is NaN beyond w = 1.5 while pulling w towards 2: steps into it are rejected."""
+    import jax.numpy as jnp
+    import numpy as np
+
+    import dtamp
+
+    scene = dtamp.load_scene(SCENES / "paper" / "chain_1.yaml")
+    scene = scene.replace(solver=scene.solver.__class__(max_iterations=15, warmup_iterations=0))
+
+    def trap(ctx):
+        index = ctx.layout.weight[0, 0, 4]
+        return [
+            dtamp.ResidualFamily(
+                name="trap",
+                kind="objective",
+                residual=lambda local, p: jnp.concatenate([10.0 * (local - 2.0), jnp.log(1.5 - local)]),
+                indices=np.array([[index]]),
+                params={"unused": np.zeros(1)},
+            )
+        ]
+
+    seen = []
+    result = dtamp.solve(scene, extra_terms=[trap], progress=lambda it: seen.append(it.cost))
+    assert np.all(np.isfinite(result.x)) and np.all(np.isfinite(seen)) and seen
+    assert result.x[result.problem.layout.weight[0, 0, 4]] < 1.5
+
+
+def test_two_processes_write_the_same_result(tmp_path):
+    """Determinism: same scene and settings, two processes, same result.json apart from timings."""
+    outputs = []
+    for name in ("a", "b"):
+        out = tmp_path / name
+        proc = _dtamp("solve", str(SCENES / "paper" / "chain_1.yaml"), "--out", str(out), "-q", timeout=600)
+        assert proc.returncode == 0, proc.stderr
+        data = json.loads((out / "result.json").read_text())
+        for key in ("compile_s", "solve_s"):
+            data["solver"].pop(key)
+        outputs.append(data)
+    assert outputs[0] == outputs[1]

@@ -82,6 +82,24 @@ CASES = [
         "objects[0].goal.position",
         "no robot can reach object 'block'",
     ),
+    (
+        "unknown joint name",
+        _set(["robots", 0, "rest"], {"elbow": 1.0}),
+        "robots[0].rest.elbow",
+        "did you mean 'elbow_joint'",
+    ),
+    (
+        "rest by name outside limits",
+        _set(["robots", 0, "rest"], {"elbow_joint": 4.0}),
+        "robots[0].rest.elbow_joint",
+        "outside the limits",
+    ),
+    (
+        "malformed urdf",
+        lambda d: d["robots"][0].update({"urdf": "bad.urdf", "flange_link": "a"}) or d["robots"][0].pop("model"),
+        "robots[0].urdf",
+        "cannot parse URDF",
+    ),
     ("bad penalty growth", _set(["penalty"], {"growth": 1.0}), "penalty.growth", "must be > 1"),
     (
         "unknown solver key",
@@ -96,6 +114,7 @@ CASES = [
 def test_malformed_scene_names_file_field_reason(label, change, field, reason, tmp_path, capsys):
     path = tmp_path / "scene.yaml"
     path.write_text(yaml.safe_dump(_with(change)))
+    (tmp_path / "bad.urdf").write_text("<robot name='x'><link name='a'/><joint name='j' type='revolute'>")
     with pytest.raises(dtamp.SceneError) as info:
         dtamp.load_scene(path)
     assert info.value.field == field

@@ -333,12 +333,23 @@ def _read_robot(reader: _Reader, node: Any, field: str) -> RobotSpec:
     mount = reader.pose(node["mount"], _join(field, "mount"))
     if "rest" in node:
         rest_field = _join(field, "rest")
-        rest = reader.vector(node["rest"], rest_field, model.dof)
+        if isinstance(node["rest"], dict):
+            # {joint_name: value}; joints not named keep their default rest value.
+            rest = model.default_rest.copy()
+            for joint, value in node["rest"].items():
+                if joint not in model.joint_names:
+                    close = difflib.get_close_matches(str(joint), model.joint_names, n=1)
+                    hint = f"; did you mean '{close[0]}'?" if close else f"; joints: {', '.join(model.joint_names)}"
+                    raise reader.fail(f"{rest_field}.{joint}", f"no joint '{joint}' in the robot's chain{hint}")
+                rest[model.joint_names.index(joint)] = reader.number(value, f"{rest_field}.{joint}")
+            labels = [f"{rest_field}.{name}" for name in model.joint_names]
+        else:
+            rest = reader.vector(node["rest"], rest_field, model.dof)
+            labels = [f"{rest_field}[{k}]" for k in range(model.dof)]
         for k, (value, lo, hi) in enumerate(zip(rest, model.lower, model.upper, strict=True)):
             if not lo <= value <= hi:
                 raise reader.fail(
-                    f"{rest_field}[{k}]",
-                    f"{value:g} is outside the limits [{lo:g}, {hi:g}] of joint '{model.joint_names[k]}'",
+                    labels[k], f"{value:g} is outside the limits [{lo:g}, {hi:g}] of joint '{model.joint_names[k]}'"
                 )
     else:
         rest = model.default_rest.copy()
