@@ -118,14 +118,6 @@ def matrix_to_rotvec_np(rot: np.ndarray) -> np.ndarray:
     return q[1:] / s * angle
 
 
-def pose_to_matrix_np(pose7: np.ndarray) -> np.ndarray:
-    """[x, y, z, qw, qx, qy, qz] to a 4x4 homogeneous transform."""
-    out = np.eye(4)
-    out[:3, :3] = quat_to_matrix_np(pose7[3:7])
-    out[:3, 3] = pose7[:3]
-    return out
-
-
 def matrix_to_pose_np(mat: np.ndarray) -> np.ndarray:
     """4x4 transforms [..., 4, 4] to poses [..., 7] as [x, y, z, qw, qx, qy, qz]."""
     mat = np.asarray(mat)
