@@ -68,7 +68,7 @@ def surface_height_params(surfaces: Sequence[SurfaceSpec]) -> dict[str, np.ndarr
     return {
         "floor": np.array(base),
         "center": np.array([s.center for s in tables]).reshape(-1, 2),
-        "half_extent": np.array([0.5 * s.extent for s in tables]).reshape(-1, 2),
+        "half_extent": np.array([0.5 * np.asarray(s.extent) for s in tables]).reshape(-1, 2),
         "rise": np.array([s.height - base for s in tables]).reshape(-1),
     }
 

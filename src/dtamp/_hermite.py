@@ -44,7 +44,9 @@ def evaluate(segment: Any, s: Any, h: Any, xp: Any = np) -> tuple[Any, Any, Any]
     return wv @ scaled, (wd @ scaled) / h, (wa @ scaled) / (h * h)
 
 
-def sample(values: np.ndarray, derivatives: np.ndarray, times: np.ndarray, horizon: float) -> tuple[np.ndarray, ...]:
+def sample(
+    values: np.ndarray, derivatives: np.ndarray, times: np.ndarray, horizon: float
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Sample a spline given at N uniform nodes on [0, horizon].
 
     Args:

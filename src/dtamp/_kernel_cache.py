@@ -67,7 +67,7 @@ def load_or_export(key: str | None, kernels: dict[str, tuple[Callable, tuple]]) 
         folder.mkdir(parents=True, exist_ok=True)
         out = {}
         for name, (function, args) in kernels.items():
-            exported = export.export(function)(*args)
+            exported = export.export(function)(*args)  # pyright: ignore[reportArgumentType]
             _write_atomic(paths[name], exported.serialize())
             out[name] = exported.call
         return out

@@ -10,6 +10,7 @@ from __future__ import annotations
 import dataclasses
 import difflib
 import math
+from collections.abc import Collection
 from importlib import resources
 from pathlib import Path
 from typing import Any
@@ -193,7 +194,7 @@ class _Reader:
     def fail(self, field: str, reason: str) -> SceneError:
         return SceneError(self.file, field, reason)
 
-    def mapping(self, node: Any, field: str, allowed: set[str], required: set[str] = frozenset()) -> dict:
+    def mapping(self, node: Any, field: str, allowed: set[str], required: Collection[str] = ()) -> dict:
         if not isinstance(node, dict):
             raise self.fail(field, f"expected a mapping, got {_describe(node)}")
         for key in node:

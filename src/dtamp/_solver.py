@@ -63,7 +63,7 @@ class SparseCholesky:
         BLAS, 4.9 ms with OpenBLAS). The rule is fixed, not timed, so that a
         solve is deterministic.
         """
-        mode = "simplicial" if matrix.shape[0] <= _SIMPLICIAL_MAX_SIZE else "supernodal"
+        mode = "simplicial" if matrix.get_shape()[0] <= _SIMPLICIAL_MAX_SIZE else "supernodal"
         return analyze(matrix, mode=mode)
 
     def solve(self, data: np.ndarray, rhs: np.ndarray) -> np.ndarray:
@@ -83,7 +83,7 @@ class SparseCholesky:
             except CholmodNotPositiveDefiniteError as exc:
                 raise np.linalg.LinAlgError(str(exc)) from None
             return np.asarray(self._factor(rhs))
-        from cholespy import CholeskySolverD, MatrixType
+        from cholespy import CholeskySolverD, MatrixType  # pyright: ignore[reportAttributeAccessIssue]
 
         try:
             solver = CholeskySolverD(
@@ -212,6 +212,7 @@ def gauss_newton(
         step = np.where(free, step, 0.0)
         slope = 2.0 * float(grad_free @ step)
         alpha, accepted = 1.0, False
+        trial, trial_cost, trial_objective = x, cost, objective
         while alpha >= _MIN_STEP_FRACTION:
             trial = x + alpha * step
             trial_cost, trial_objective = problem.cost(trial, tuple(mu))

@@ -193,8 +193,8 @@ def check_result(directory: str | Path) -> CheckReport:
             height_error = abs(bottom - _surface_height(surfaces, pose[:2, 3]))
             # A face error is a rotation; measure it as displacement at half the longest side.
             amount = max(height_error, face_error * 0.5 * max(obj["size"]))
-            if rest_anchor is None:
-                rest_anchor = pose
-            amount = max(amount, _corner_distance(pose, rest_anchor, corners))
+            anchor = pose if rest_anchor is None else rest_anchor
+            rest_anchor = anchor
+            amount = max(amount, _corner_distance(pose, anchor, corners))
             record("resting", name, times[k], amount, POSE_TOLERANCE)
     return CheckReport(worst=worst, failures=failures)

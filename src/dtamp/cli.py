@@ -149,8 +149,8 @@ def cmd_info(args: argparse.Namespace) -> int:
     from dtamp._transcription import build_problem
 
     scene, error = _load(args.scene)
-    if error:
-        return _error(error)
+    if error or scene is None:
+        return _error(error or "no scene")
     print(_describe_scene(scene, build_problem(scene)))
     return EXIT_OK
 

@@ -11,6 +11,8 @@ block whose long axis is z).
 
 from __future__ import annotations
 
+from typing import Any
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -156,7 +158,7 @@ def _velocity_family(ctx: TranscriptionContext) -> ResidualFamily:
         axes = grasp_frame_axes(obj)
         for k in range(scene.segments):
             for s in CONSTRAINT_POINTS:
-                parts = [layout.object_segment(j, k)]
+                parts: list[Any] = [layout.object_segment(j, k)]
                 for group in groups:
                     for i in group.robots:
                         parts.append(layout.robot_segment(i, k))
