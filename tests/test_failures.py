@@ -135,3 +135,40 @@ def test_two_processes_write_the_same_result(tmp_path):
             data["solver"].pop(key)
         outputs.append(data)
     assert outputs[0] == outputs[1]
+
+
+def test_sigint_while_compiling_exits_promptly_with_the_initial_iterate(tmp_path):
+    """Ctrl-C during a cold JIT compilation: the initial iterate is written, nothing earlier is lost."""
+    out = tmp_path / "out"
+    out.mkdir()
+    earlier = '{"earlier": true}\n'
+    (out / "result.json").write_text(earlier)
+    env = dict(os.environ, PYTHONUNBUFFERED="1", DTAMP_CACHE_DIR=str(tmp_path / "cold-cache"))
+    proc = subprocess.Popen(
+        [
+            sys.executable,
+            "-m",
+            "dtamp.cli",
+            "solve",
+            str(SCENES / "paper" / "chain_3.yaml"),
+            "--out",
+            str(out),
+            "--force",
+        ],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+        env=env,
+    )
+    assert proc.stderr is not None
+    for line in proc.stderr:
+        if "compiling" in line:
+            break
+    proc.send_signal(signal.SIGINT)
+    _, rest = proc.communicate(timeout=60)
+    assert proc.returncode == 130, rest
+    assert "interrupted before the first iteration" in rest
+    assert (out / "result.json").read_text() == earlier
+    data = json.loads((out / "interrupted" / "result.json").read_text())
+    assert data["solver"]["status"] == "interrupted" and data["solver"]["iterations"] == 0
+    assert data["converged"] is False and len(data["robots"]) == 3

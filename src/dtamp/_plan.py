@@ -18,16 +18,13 @@ import tempfile
 from pathlib import Path
 from typing import Any
 
-import jax
-import jax.numpy as jnp
 import numpy as np
 
 from dtamp import _hermite
-from dtamp._rotations import matrix_to_pose_np
+from dtamp._rotations import matrix_to_pose_np, rotvec_to_matrix
 from dtamp._scene import Scene
 from dtamp._solver import SolveReport
 from dtamp._transcription import Problem
-from dtamp.terms._common import object_matrix
 from dtamp.terms.grasp import grasp_in_object_np
 
 __all__ = ["Event", "Result", "extract_events", "write_json_atomic"]
@@ -174,8 +171,20 @@ class Result:
         poses, _, _ = _hermite.sample(
             self.x[layout.pose[obj]], self.x[layout.pose_rate[obj]], times, self.scene.horizon
         )
-        mats = np.asarray(jax.vmap(object_matrix)(jnp.asarray(poses)))
+        mats = np.tile(np.eye(4), (len(times), 1, 1))
+        for k, pose in enumerate(poses):
+            mats[k, :3, :3] = rotvec_to_matrix(pose[3:], xp=np)
+            mats[k, :3, 3] = pose[:3]
         return matrix_to_pose_np(mats)
+
+    def ee_trajectory(self, robot: int, q: np.ndarray) -> np.ndarray:
+        """End-effector poses [K, 4, 4] for joint samples ``q`` (NumPy, no JAX)."""
+        spec = self.scene.robots[robot]
+        mount = spec.mount.matrix()
+        out = np.tile(np.eye(4), (len(q), 1, 1))
+        for k, values in enumerate(q):
+            out[k, :3, :3], out[k, :3, 3] = spec.model.forward_kinematics_frame(values, mount, xp=np)
+        return out
 
     def weights_at(self, times: np.ndarray) -> np.ndarray:
         """w_ij at ``times`` [robots, objects, K] (right-continuous, last segment at T)."""
@@ -198,17 +207,18 @@ class Result:
             f"objective {rep.objective:.4g}, compile {rep.compile_s:.2f} s, solve {rep.solve_s:.2f} s"
         )
 
-    def to_dict(self, urdf_paths: dict[str, str] | None = None) -> dict[str, Any]:
-        """The result.json document (``urdf`` fields as given in ``urdf_paths``)."""
+    def to_dict(self, urdf_paths: dict[str, str] | None = None, violations: bool = True) -> dict[str, Any]:
+        """The result.json document (``urdf`` fields as given in ``urdf_paths``).
+
+        ``violations=False`` leaves the per-instance violation list empty
+        (it evaluates every residual, too slow for an emergency write).
+        """
         scene, layout = self.scene, self.problem.layout
         times = self.sample_times()
         robots = []
         for i, robot in enumerate(scene.robots):
             q, _, _ = self.joint_trajectory(i, times)
-            mount = jnp.asarray(robot.mount.matrix())
-            ee = np.asarray(
-                jax.vmap(lambda v, model=robot.model, mount=mount: model.forward_kinematics(v, mount))(jnp.asarray(q))
-            )
+            ee = self.ee_trajectory(i, q)
             robots.append(
                 {
                     "name": robot.name,
@@ -289,11 +299,11 @@ class Result:
                 "backend": rep.backend,
                 "history": [dataclasses.asdict(h) for h in rep.history],
             },
-            "violations": [] if rep.converged else self.problem.violation_details(self.x)[:50],
+            "violations": [] if rep.converged or not violations else self.problem.violation_details(self.x)[:50],
             "variables": {"x": self.x.tolist()},
         }
 
-    def save(self, out_dir: str | Path) -> Path:
+    def save(self, out_dir: str | Path, violations: bool = True) -> Path:
         """Write ``out_dir/result.json`` and one URDF per robot; returns the JSON path."""
         out = Path(out_dir)
         out.mkdir(parents=True, exist_ok=True)
@@ -303,5 +313,5 @@ class Result:
             robot.model.write_urdf(out / relative, robot.mount.matrix(), EE_LINK)
             urdf_paths[robot.name] = relative
         path = out / "result.json"
-        write_json_atomic(path, self.to_dict(urdf_paths))
+        write_json_atomic(path, self.to_dict(urdf_paths, violations=violations))
         return path

@@ -15,6 +15,7 @@ import xml.etree.ElementTree as ET
 from collections.abc import Callable
 from functools import lru_cache
 from pathlib import Path
+from typing import Any
 
 import jax.numpy as jnp
 import numpy as np
@@ -170,28 +171,29 @@ class RobotModel:
         return jnp.concatenate([top, jnp.array([[0.0, 0.0, 0.0, 1.0]])], axis=0)
 
     def forward_kinematics_frame(
-        self, q: Float[Array, " n"], mount: Float[Array, "4 4"]
-    ) -> tuple[Float[Array, "3 3"], Float[Array, 3]]:
+        self, q: Float[Array, " n"] | np.ndarray, mount: Float[Array, "4 4"] | np.ndarray, xp: Any = jnp
+    ) -> tuple[Any, Any]:
         """End-effector rotation and position in the world.
 
         Works on (rotation, position) pairs rather than 4x4 matrices: fewer
-        operations to trace, compile and differentiate.
+        operations to trace, compile and differentiate. ``xp`` is
+        ``jax.numpy`` (default) or ``numpy`` (writing results without JAX).
         """
         rot, pos = mount[:3, :3], mount[:3, 3]
         for k, joint_type in enumerate(self.joint_types):
             origin = self.joint_origins[k]
-            pos = pos + rot @ jnp.asarray(origin[:3, 3])
+            pos = pos + rot @ xp.asarray(origin[:3, 3])
             if not np.allclose(origin[:3, :3], np.eye(3)):
-                rot = rot @ jnp.asarray(origin[:3, :3])
+                rot = rot @ xp.asarray(origin[:3, :3])
             axis = self.joint_axes[k]
             if joint_type == "prismatic":
-                pos = pos + (rot @ jnp.asarray(axis)) * q[k]
+                pos = pos + (rot @ xp.asarray(axis)) * q[k]
             else:
-                rot = _rotate_about(rot, axis, q[k])
+                rot = _rotate_about(rot, axis, q[k], xp)
         tail = self.tail
-        pos = pos + rot @ jnp.asarray(tail[:3, 3])
+        pos = pos + rot @ xp.asarray(tail[:3, 3])
         if not np.allclose(tail[:3, :3], np.eye(3)):
-            rot = rot @ jnp.asarray(tail[:3, :3])
+            rot = rot @ xp.asarray(tail[:3, :3])
         return rot, pos
 
     def write_urdf(self, path: Path, mount: np.ndarray, ee_link: str) -> None:
@@ -250,12 +252,10 @@ def _fixed_joint_element(name: str, parent: str, child: str, transform: np.ndarr
     return joint
 
 
-def _rotate_about(rot: Float[Array, "3 3"], axis: np.ndarray, angle: Float[Array, ""]) -> Float[Array, "3 3"]:
+def _rotate_about(rot: Any, axis: np.ndarray, angle: Any, xp: Any = jnp) -> Any:
     """``rot @ R(axis, angle)`` for a constant unit axis (Rodrigues, constant K)."""
     k = np.array([[0.0, -axis[2], axis[1]], [axis[2], 0.0, -axis[0]], [-axis[1], axis[0], 0.0]])
-    return rot @ (
-        jnp.asarray(np.eye(3)) + jnp.sin(angle) * jnp.asarray(k) + (1.0 - jnp.cos(angle)) * jnp.asarray(k @ k)
-    )
+    return rot @ (xp.asarray(np.eye(3)) + xp.sin(angle) * xp.asarray(k) + (1.0 - xp.cos(angle)) * xp.asarray(k @ k))
 
 
 def load_robot_model(

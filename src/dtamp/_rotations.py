@@ -8,6 +8,8 @@ never log maps, so they stay smooth near a half turn.
 
 from __future__ import annotations
 
+from typing import Any
+
 import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, Float
@@ -15,9 +17,9 @@ from jaxtyping import Array, Float
 _SMALL_ANGLE_SQ = 1e-8
 
 
-def _skew(v: Float[Array, 3]) -> Float[Array, "3 3"]:
-    zero = jnp.zeros_like(v[0])
-    return jnp.array(
+def _skew(v: Float[Array, "3"], xp: Any = jnp) -> Float[Array, "3 3"]:
+    zero = xp.zeros_like(v[0])
+    return xp.array(
         [
             [zero, -v[2], v[1]],
             [v[2], zero, -v[0]],
@@ -26,25 +28,26 @@ def _skew(v: Float[Array, 3]) -> Float[Array, "3 3"]:
     )
 
 
-def rotvec_to_matrix(rotvec: Float[Array, 3]) -> Float[Array, "3 3"]:
+def rotvec_to_matrix(rotvec: Float[Array, "3"], xp: Any = jnp) -> Float[Array, "3 3"]:
     """Rodrigues' formula, differentiable at zero (Taylor branch).
 
     Args:
         rotvec: Rotation vector, axis times angle in radians.
+        xp: ``jax.numpy`` (default, inside residuals) or ``numpy`` (results).
 
     Returns:
         The rotation matrix.
     """
-    angle_sq = jnp.dot(rotvec, rotvec)
+    angle_sq = xp.dot(rotvec, rotvec)
     small = angle_sq < _SMALL_ANGLE_SQ
     # Keep the sqrt away from zero on the branch that is not taken, so that
     # the gradient of the unused branch is finite (the jnp.where NaN trap).
-    safe_sq = jnp.where(small, 1.0, angle_sq)
-    angle = jnp.sqrt(safe_sq)
-    sin_over = jnp.where(small, 1.0 - angle_sq / 6.0, jnp.sin(angle) / angle)
-    one_minus_cos_over = jnp.where(small, 0.5 - angle_sq / 24.0, (1.0 - jnp.cos(angle)) / safe_sq)
-    k = _skew(rotvec)
-    return jnp.eye(3) + sin_over * k + one_minus_cos_over * (k @ k)
+    safe_sq = xp.where(small, 1.0, angle_sq)
+    angle = xp.sqrt(safe_sq)
+    sin_over = xp.where(small, 1.0 - angle_sq / 6.0, xp.sin(angle) / angle)
+    one_minus_cos_over = xp.where(small, 0.5 - angle_sq / 24.0, (1.0 - xp.cos(angle)) / safe_sq)
+    k = _skew(rotvec, xp)
+    return xp.eye(3) + sin_over * k + one_minus_cos_over * (k @ k)
 
 
 def rpy_to_matrix_np(rpy: np.ndarray) -> np.ndarray:

@@ -8,12 +8,16 @@ Exit codes: 0 a valid plan (or a passed check), 1 the solve did not converge
 from __future__ import annotations
 
 import argparse
+import os
 import signal
 import sys
+import threading
 import time
 from pathlib import Path
 
 EXIT_OK, EXIT_INFEASIBLE, EXIT_INPUT, EXIT_INTERRUPTED = 0, 1, 2, 130
+#: After Ctrl-C, how long an iterating solve gets to stop by itself.
+_INTERRUPT_GRACE_S = 0.5
 
 
 def _error(message: str) -> int:
@@ -78,31 +82,59 @@ def _load(path: str):
 
 def _run_solve(scene, out: Path | None, quiet: bool, time_limit: float | None, force: bool) -> int:
     from dtamp._api import solve
+    from dtamp._transcription import build_problem
 
     if out is not None and out.exists() and any(out.iterdir()) and not force:
         return _error(f"{out} exists and is not empty; pass --force to overwrite it")
     earlier = out is not None and (out / "result.json").exists()
-    interrupted = {"flag": False}
+    interrupted = threading.Event()
 
     def on_sigint(signum, frame):  # noqa: ARG001
-        interrupted["flag"] = True
+        interrupted.set()
 
-    previous = signal.signal(signal.SIGINT, on_sigint)
     deadline = None if time_limit is None else time.perf_counter() + time_limit
 
     def should_stop() -> str | None:
-        if interrupted["flag"]:
+        if interrupted.is_set():
             return "interrupted"
         if deadline is not None and time.perf_counter() > deadline:
             return "time_limit"
         return None
 
+    def target_for(status: str) -> Path | None:
+        if out is None:
+            return None
+        # A stopped solve never replaces a finished one: keep it beside.
+        return out / "interrupted" if status in ("interrupted", "time_limit") and earlier else out
+
     print(f"solving {scene.name}: {len(scene.robots)} robots, {len(scene.objects)} objects", file=sys.stderr)
+    # The solve runs in a worker thread so that Ctrl-C is handled within a
+    # second even while XLA compiles (a C++ call Python cannot interrupt).
+    state: dict = {}
+
+    def work() -> None:
+        try:
+            state["problem"] = build_problem(scene)
+            print(f"variables: {state['problem'].size}; compiling (cached after the first run)", file=sys.stderr)
+            state["result"] = solve(scene, problem=state["problem"], progress=_Progress(quiet), should_stop=should_stop)
+        except BaseException as exc:  # noqa: BLE001 - re-raised in the main thread
+            state["error"] = exc
+
+    previous = signal.signal(signal.SIGINT, on_sigint)
+    worker = threading.Thread(target=work, name="dtamp-solve", daemon=True)
     try:
-        result = solve(scene, progress=_Progress(quiet), should_stop=should_stop)
+        worker.start()
+        while worker.is_alive():
+            worker.join(0.05)
+            if interrupted.is_set():
+                worker.join(_INTERRUPT_GRACE_S)  # an iterating solve stops at once
+                if worker.is_alive():
+                    return _interrupted_before_iterating(scene, state.get("problem"), target_for("interrupted"))
     finally:
         signal.signal(signal.SIGINT, previous)
-    print(f"variables: {result.report.variables}", file=sys.stderr)
+    if "error" in state:
+        raise state["error"]
+    result = state["result"]
     print(result.summary(), file=sys.stderr)
     worst = sorted(result.report.max_violation.items(), key=lambda kv: -kv[1])
     print("largest violation per family: " + ", ".join(f"{k} {v:.1e}" for k, v in worst), file=sys.stderr)
@@ -117,16 +149,44 @@ def _run_solve(scene, out: Path | None, quiet: bool, time_limit: float | None, f
                 f"  {detail['family']:<16} {detail['subject']:<24} {when:<12}  violation {detail['amount']:.3g}",
                 file=sys.stderr,
             )
-    if out is not None:
-        target = out
-        if result.report.status in ("interrupted", "time_limit") and earlier:
-            # A stopped solve never replaces a finished one: keep it beside.
-            target = out / "interrupted"
+    target = target_for(result.report.status)
+    if target is not None:
         path = result.save(target)
         print(f"wrote {path}", file=sys.stderr)
     if result.report.status == "interrupted":
         return EXIT_INTERRUPTED
     return EXIT_OK if result.converged else EXIT_INFEASIBLE
+
+
+def _interrupted_before_iterating(scene, problem, target: Path | None) -> int:
+    """Ctrl-C while compiling: write the initial iterate (the best so far) and leave at once."""
+    from dtamp._plan import Result
+    from dtamp._solver import SolveReport
+    from dtamp._transcription import initial_guess
+
+    print("interrupted before the first iteration (while compiling)", file=sys.stderr)
+    if problem is not None and target is not None:
+        report = SolveReport(
+            variables=problem.size,
+            residual_rows=problem.rows,
+            iterations=0,
+            converged=False,
+            status="interrupted",
+            compile_s=0.0,
+            solve_s=0.0,
+            objective=float("nan"),
+            cost=float("nan"),
+            max_violation={},
+            penalty=(scene.penalty.equality, scene.penalty.inequality),
+            history=[],
+            backend="",
+        )
+        path = Result(scene, problem, initial_guess(problem), report).save(target, violations=False)
+        print(f"wrote {path}", file=sys.stderr)
+    sys.stderr.flush()
+    sys.stdout.flush()
+    # The compiling thread cannot be stopped; leave without waiting for it.
+    os._exit(EXIT_INTERRUPTED)
 
 
 def cmd_solve(args: argparse.Namespace) -> int:

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from typing import Any
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -24,12 +26,12 @@ def spline_point(local: Float[Array, " k"], dim: int, s: Float[Array, ""], h: fl
 Frame = tuple[Float[Array, "3 3"], Float[Array, "3"]]
 
 
-def object_frame(pose6: Float[Array, 6]) -> Frame:
+def object_frame(pose6: Float[Array, "6"]) -> Frame:
     """Object pose vector (position, rotation vector) to (rotation, position)."""
     return rotvec_to_matrix(pose6[3:]), pose6[:3]
 
 
-def object_matrix(pose6: Float[Array, 6]) -> Float[Array, "4 4"]:
+def object_matrix(pose6: Float[Array, "6"]) -> Float[Array, "4 4"]:
     """Object pose vector to a 4x4 transform (for results, not residuals)."""
     rot, pos = object_frame(pose6)
     return jnp.concatenate([jnp.concatenate([rot, pos[:, None]], axis=1), jnp.array([[0.0, 0.0, 0.0, 1.0]])])
@@ -46,16 +48,16 @@ def invert(frame: Frame) -> Frame:
     return rot_t, -rot_t @ frame[1]
 
 
-def pose_features(frame: Frame) -> Float[Array, 9]:
+def pose_features(frame: Frame) -> Float[Array, "9"]:
     """Position and two scaled rotation columns: smooth, zero difference iff equal poses."""
     rot, pos = frame
     return jnp.concatenate([pos, ORIENTATION_LENGTH * rot[:, 0], ORIENTATION_LENGTH * rot[:, 2]])
 
 
-def axis_rotation(axis: Float[Array, 3], angle: Float[Array, ""]) -> Float[Array, "3 3"]:
-    """Rotation by ``angle`` about a unit axis."""
-    k = jnp.array([[0.0, -axis[2], axis[1]], [axis[2], 0.0, -axis[0]], [-axis[1], axis[0], 0.0]])
-    return jnp.eye(3) + jnp.sin(angle) * k + (1.0 - jnp.cos(angle)) * (k @ k)
+def axis_rotation(axis: Float[Array, "3"], angle: Float[Array, ""], xp: Any = jnp) -> Float[Array, "3 3"]:
+    """Rotation by ``angle`` about a unit axis (``xp``: ``jax.numpy`` or ``numpy``)."""
+    k = xp.array([[0.0, -axis[2], axis[1]], [axis[2], 0.0, -axis[0]], [-axis[1], axis[0], 0.0]])
+    return xp.eye(3) + xp.sin(angle) * k + (1.0 - xp.cos(angle)) * (k @ k)
 
 
 def feature_rate(fn, primal, tangent) -> tuple[Array, Array]:

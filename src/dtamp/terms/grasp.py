@@ -55,17 +55,17 @@ def top_down_theta(obj: ObjectSpec) -> float:
     return float(np.arctan2(-down @ axes[:, 1], down @ axes[:, 2]))
 
 
-def grasp_in_object(delta: jax.Array, theta: jax.Array, axes: jax.Array) -> Frame:
+def grasp_in_object(delta: jax.Array, theta: jax.Array, axes: jax.Array, xp: Any = jnp) -> Frame:
     """Frame of the end effector in the object frame while grasping."""
     long_axis = axes[:, 0]
-    return axis_rotation(long_axis, theta) @ axes, delta * long_axis
+    return axis_rotation(long_axis, theta, xp) @ axes, delta * long_axis
 
 
 def grasp_in_object_np(delta: float, theta: float, obj: ObjectSpec) -> np.ndarray:
     """4x4 end-effector pose in the object frame (for writing results)."""
-    rot, pos = grasp_in_object(jnp.asarray(delta), jnp.asarray(theta), jnp.asarray(grasp_frame_axes(obj)))
+    rot, pos = grasp_in_object(np.asarray(delta), np.asarray(theta), grasp_frame_axes(obj), xp=np)  # pyright: ignore[reportArgumentType]
     out = np.eye(4)
-    out[:3, :3], out[:3, 3] = np.asarray(rot), np.asarray(pos)
+    out[:3, :3], out[:3, 3] = rot, pos
     return out
 
 
