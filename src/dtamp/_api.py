@@ -9,7 +9,7 @@ import numpy as np
 
 from dtamp._plan import Result
 from dtamp._scene import Scene
-from dtamp._solver import ProgressFn, SolveReport, StopFn, gauss_newton
+from dtamp._solver import IterationRecord, ProgressFn, SolveReport, StopFn, gauss_newton
 from dtamp._transcription import Problem, TermBuilder, build_problem, initial_guess, warmup_mask
 
 
@@ -59,7 +59,16 @@ def solve(
         if warmup.status in ("interrupted", "time_limit"):
             interrupted = dataclasses.replace(warmup, converged=False, warmup_iterations=warmup.iterations)
             return Result(scene, problem, x0, interrupted)
-    x, report = gauss_newton(problem, x0, settings, scene.penalty, progress=progress, should_stop=should_stop)
+    main_progress: ProgressFn | None = progress
+    if progress is not None and warmup is not None:
+        offset = warmup.iterations
+
+        def numbered_on(record: IterationRecord) -> None:  # iterations continue from the warm-up
+            progress(dataclasses.replace(record, iteration=record.iteration + offset))
+
+        main_progress = numbered_on
+
+    x, report = gauss_newton(problem, x0, settings, scene.penalty, progress=main_progress, should_stop=should_stop)
     if warmup is not None:
         report = _merge(warmup, report)
     return Result(scene, problem, x, report)
