@@ -50,36 +50,31 @@ def test_unsolvable_scene_fails_honestly(tmp_path):
     assert any("block" in v["subject"] for v in data["violations"])
 
 
-def test_sigint_keeps_earlier_result_and_writes_interrupted_iterate(tmp_path):
+EARLIER = '{"earlier": true}\n'
+
+
+def _interrupt_solve(tmp_path, scene: str, wait_for: str, **env_extra):
+    """Start `dtamp solve SCENE --force` over an earlier result, send SIGINT once stderr shows
+    ``wait_for``; returns the output folder, the exit code and the rest of stderr."""
     out = tmp_path / "out"
     out.mkdir()
-    earlier = '{"earlier": true}\n'
-    (out / "result.json").write_text(earlier)
-    env = dict(os.environ, PYTHONUNBUFFERED="1")
-    proc = subprocess.Popen(
-        [
-            sys.executable,
-            "-m",
-            "dtamp.cli",
-            "solve",
-            str(SCENES / "paper" / "chain_5.yaml"),
-            "--out",
-            str(out),
-            "--force",
-        ],
-        stdout=subprocess.PIPE,
-        stderr=subprocess.PIPE,
-        text=True,
-        env=env,
-    )
+    (out / "result.json").write_text(EARLIER)
+    env = dict(os.environ, PYTHONUNBUFFERED="1", **env_extra)
+    command = [sys.executable, "-m", "dtamp.cli", "solve", str(SCENES / "paper" / scene), "--out", str(out), "--force"]
+    proc = subprocess.Popen(command, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env)
     assert proc.stderr is not None
-    for line in proc.stderr:  # wait until it is iterating
-        if "iter" in line:
+    for line in proc.stderr:
+        if wait_for in line:
             break
     proc.send_signal(signal.SIGINT)
     _, rest = proc.communicate(timeout=60)
-    assert proc.returncode == 130, rest
-    assert (out / "result.json").read_text() == earlier  # untouched
+    return out, proc.returncode, rest
+
+
+def test_sigint_keeps_earlier_result_and_writes_interrupted_iterate(tmp_path):
+    out, code, rest = _interrupt_solve(tmp_path, "chain_5.yaml", wait_for="iter")  # once it is iterating
+    assert code == 130, rest
+    assert (out / "result.json").read_text() == EARLIER  # untouched
     data = json.loads((out / "interrupted" / "result.json").read_text())
     assert data["converged"] is False and data["solver"]["status"] == "interrupted"
     assert data["solver"]["iterations"] >= 1
@@ -139,36 +134,12 @@ def test_two_processes_write_the_same_result(tmp_path):
 
 def test_sigint_while_compiling_exits_promptly_with_the_initial_iterate(tmp_path):
     """Ctrl-C during a cold JIT compilation: the initial iterate is written, nothing earlier is lost."""
-    out = tmp_path / "out"
-    out.mkdir()
-    earlier = '{"earlier": true}\n'
-    (out / "result.json").write_text(earlier)
-    env = dict(os.environ, PYTHONUNBUFFERED="1", DTAMP_CACHE_DIR=str(tmp_path / "cold-cache"))
-    proc = subprocess.Popen(
-        [
-            sys.executable,
-            "-m",
-            "dtamp.cli",
-            "solve",
-            str(SCENES / "paper" / "chain_3.yaml"),
-            "--out",
-            str(out),
-            "--force",
-        ],
-        stdout=subprocess.PIPE,
-        stderr=subprocess.PIPE,
-        text=True,
-        env=env,
+    out, code, rest = _interrupt_solve(
+        tmp_path, "chain_3.yaml", wait_for="compiling", DTAMP_CACHE_DIR=str(tmp_path / "cold-cache")
     )
-    assert proc.stderr is not None
-    for line in proc.stderr:
-        if "compiling" in line:
-            break
-    proc.send_signal(signal.SIGINT)
-    _, rest = proc.communicate(timeout=60)
-    assert proc.returncode == 130, rest
+    assert code == 130, rest
     assert "interrupted before the first iteration" in rest
-    assert (out / "result.json").read_text() == earlier
+    assert (out / "result.json").read_text() == EARLIER
     data = json.loads((out / "interrupted" / "result.json").read_text())
     assert data["solver"]["status"] == "interrupted" and data["solver"]["iterations"] == 0
     assert data["converged"] is False and len(data["robots"]) == 3

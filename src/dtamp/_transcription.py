@@ -39,7 +39,6 @@ __all__ = [
     "TranscriptionContext",
     "build_problem",
     "register_term",
-    "registered_terms",
 ]
 
 Kind = Literal["equality", "inequality", "objective"]
@@ -178,11 +177,6 @@ def register_term(name: str) -> Callable[[TermBuilder], TermBuilder]:
     return decorator
 
 
-def registered_terms() -> dict[str, TermBuilder]:
-    """The registered term builders by name."""
-    return dict(_TERMS)
-
-
 def robot_groups(scene: Scene) -> tuple[RobotGroup, ...]:
     """Group robots with identical chains (mounts may differ)."""
     groups: dict[tuple, list[int]] = {}
@@ -270,11 +264,6 @@ class Problem:
         one = jax.tree_util.tree_map(lambda a: jax.ShapeDtypeStruct(np.shape(a)[1:], np.asarray(a).dtype), fam.params)
         return int(jax.eval_shape(fam.residual, local, one).shape[0])
 
-    @property
-    def constraint_families(self) -> list[str]:
-        """Names of the constraint (non-objective) families."""
-        return [f.name for f in self.families if f.kind != "objective"]
-
     def counts(self) -> list[tuple[str, str, int, int]]:
         """(name, kind, instances, rows) for every family."""
         return [(f.name, f.kind, f.instances, f.instances * self._rows_per_instance[id(f)]) for f in self.families]
@@ -340,14 +329,6 @@ class Problem:
         """(total cost, objective part) at x."""
         total, objective = self._cost(jnp.asarray(x), jnp.asarray(penalty), self._data)
         return float(total), float(objective)
-
-    def residuals(self, x: np.ndarray) -> dict[str, np.ndarray]:
-        """Raw residual values per family, [I, m] (constraint sign as declared)."""
-        out = {}
-        for fam, (idx, params) in zip(self.families, self._data, strict=True):
-            out.setdefault(fam.name, [])
-            out[fam.name].append(np.asarray(jax.vmap(fam.residual)(jnp.asarray(x)[idx], params)))
-        return {k: np.concatenate(v) for k, v in out.items()}
 
     def _violations(self, raw: tuple) -> dict[str, float]:
         result: dict[str, float] = {}
