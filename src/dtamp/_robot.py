@@ -111,6 +111,10 @@ class RobotModel:
         lower: Lower joint limits (``-inf`` where unbounded).
         upper: Upper joint limits (``+inf`` where unbounded).
         default_rest: Rest configuration used when the scene gives none.
+        gripper_capsule: ``(radius, z0, z1)``: collision capsule of a gripper
+            the URDF lacks, its axis from ``z0`` to ``z1`` along the
+            end-effector z axis (m, from the end-effector origin). Written
+            into the output URDF as a link ``dtamp_gripper``.
     """
 
     name: str
@@ -126,6 +130,7 @@ class RobotModel:
     lower: np.ndarray
     upper: np.ndarray
     default_rest: np.ndarray
+    gripper_capsule: tuple[float, float, float] | None = None
 
     @property
     def dof(self) -> int:
@@ -179,7 +184,24 @@ class RobotModel:
         operations to trace, compile and differentiate. ``xp`` is
         ``jax.numpy`` (default) or ``numpy`` (writing results without JAX).
         """
+        rot, pos = self.body_frames(q, mount, xp)[-1]
+        tail = self.tail
+        pos = pos + rot @ xp.asarray(tail[:3, 3])
+        if not np.allclose(tail[:3, :3], np.eye(3)):
+            rot = rot @ xp.asarray(tail[:3, :3])
+        return rot, pos
+
+    def body_frames(
+        self, q: Float[Array, " n"] | np.ndarray, mount: Float[Array, "4 4"] | np.ndarray, xp: Any = jnp
+    ) -> list[tuple[Any, Any]]:
+        """World (rotation, position) of the chain's n + 1 bodies.
+
+        Body 0 is the root link (the mount pose), body k + 1 the child link of
+        joint k. Links attached by fixed joints belong to the body above them
+        (see :mod:`dtamp._collision_model`).
+        """
         rot, pos = mount[:3, :3], mount[:3, 3]
+        frames = [(rot, pos)]
         for k, joint_type in enumerate(self.joint_types):
             origin = self.joint_origins[k]
             pos = pos + rot @ xp.asarray(origin[:3, 3])
@@ -190,11 +212,20 @@ class RobotModel:
                 pos = pos + (rot @ xp.asarray(axis)) * q[k]
             else:
                 rot = _rotate_about(rot, axis, q[k], xp)
-        tail = self.tail
-        pos = pos + rot @ xp.asarray(tail[:3, 3])
-        if not np.allclose(tail[:3, :3], np.eye(3)):
-            rot = rot @ xp.asarray(tail[:3, :3])
-        return rot, pos
+            frames.append((rot, pos))
+        return frames
+
+    def body_reach(self) -> np.ndarray:
+        """[n + 1] upper bounds on the distance of each body's origin from the root."""
+        out = [0.0]
+        for origin, joint_type, lo, hi in zip(
+            self.joint_origins, self.joint_types, self.lower, self.upper, strict=True
+        ):
+            step = float(np.linalg.norm(origin[:3, 3]))
+            if joint_type == "prismatic":
+                step += float(max(abs(lo), abs(hi)))
+            out.append(out[-1] + step)
+        return np.array(out)
 
     def write_urdf(self, path: Path, mount: np.ndarray, ee_link: str) -> None:
         """Write this robot as a standalone URDF.
@@ -231,9 +262,29 @@ class RobotModel:
         root.append(
             _fixed_joint_element(self.flange_link + "_to_" + ee_link, self.flange_link, ee_link, self.ee_offset)
         )
+        if self.gripper_capsule is not None:
+            root.append(_capsule_link("dtamp_gripper", *self.gripper_capsule))
+            root.append(_fixed_joint_element(ee_link + "_to_dtamp_gripper", ee_link, "dtamp_gripper", np.eye(4)))
         ET.indent(tree)
         path.parent.mkdir(parents=True, exist_ok=True)
         tree.write(path, encoding="unicode", xml_declaration=True)
+
+
+def _capsule_link(name: str, radius: float, z0: float, z1: float) -> ET.Element:
+    """A link whose geometry is a capsule along z: a cylinder and two spheres."""
+    link = ET.Element("link", {"name": name})
+    parts = [
+        ("cylinder", {"radius": repr(radius), "length": repr(abs(z1 - z0))}, 0.5 * (z0 + z1)),
+        ("sphere", {"radius": repr(radius)}, z0),
+        ("sphere", {"radius": repr(radius)}, z1),
+    ]
+    for tag in ("visual", "collision"):
+        for shape, attributes, z in parts:
+            element = ET.SubElement(link, tag)
+            ET.SubElement(element, "origin", {"xyz": f"0 0 {z!r}", "rpy": "0 0 0"})
+            geometry = ET.SubElement(element, "geometry")
+            ET.SubElement(geometry, shape, attributes)
+    return link
 
 
 def _fixed_joint_element(name: str, parent: str, child: str, transform: np.ndarray) -> ET.Element:
@@ -264,6 +315,7 @@ def load_robot_model(
     ee_offset: np.ndarray | None = None,
     name: str | None = None,
     default_rest: np.ndarray | None = None,
+    gripper_capsule: tuple[float, float, float] | None = None,
 ) -> RobotModel:
     """Build a :class:`RobotModel` from a URDF file.
 
@@ -277,6 +329,8 @@ def load_robot_model(
         name: Model name; defaults to the file stem.
         default_rest: Rest configuration; defaults to the joint-range midpoint
             (zero for unbounded joints).
+        gripper_capsule: Collision capsule of a gripper missing from the URDF
+            (see :class:`RobotModel`).
 
     Raises:
         RobotModelError: The file is missing or malformed, the link is
@@ -363,6 +417,7 @@ def load_robot_model(
         lower=lower_arr,
         upper=upper_arr,
         default_rest=np.asarray(default_rest, dtype=float),
+        gripper_capsule=gripper_capsule,
     )
 
 
@@ -377,6 +432,10 @@ def offset_matrix(xyz: tuple[float, float, float], rpy: tuple[float, float, floa
 #: Gripper length added beyond the UR5 tool flange (a Robotiq 2F-85-like
 #: parallel gripper: the grasp centre sits 0.15 m out along the tool axis).
 UR5_GRIPPER_LENGTH = 0.15
+#: Its collision capsule: radius 3.5 cm around the tool axis, from the flange
+#: to 3.5 cm above the grasp centre (the fingers around a grasped block are
+#: not modelled; see docs/method.md).
+UR5_GRIPPER_CAPSULE = (0.035, -0.12, -0.07)
 
 _BUILTIN: dict[str, Callable[[], RobotModel]] = {}
 
@@ -411,6 +470,7 @@ def _ur5() -> RobotModel:
         flange_link="wrist_3_link",
         ee_offset=offset_matrix((0.0, 0.0823 + UR5_GRIPPER_LENGTH, 0.0), (-math.pi / 2, 0.0, 0.0)),
         name="ur5",
+        gripper_capsule=UR5_GRIPPER_CAPSULE,
         default_rest=np.array([0.0, -math.pi / 2, math.pi / 2, -math.pi / 2, -math.pi / 2, 0.0]),
     )
 
@@ -440,3 +500,91 @@ def _kinova() -> RobotModel:
 def get_builtin_model(name: str) -> RobotModel:
     """The built-in model ``name`` (raises KeyError when unknown)."""
     return _BUILTIN[name]()
+
+
+#: The omnidirectional platform of the mobile Kinova: footprint, height, and
+#: where the arm stands on it (x forward from the platform centre).
+MOBILE_PLATFORM_SIZE = (0.5, 0.4, 0.3)
+MOBILE_ARM_OFFSET = 0.15
+#: Travel of the planar base joints (m) and yaw range (rad).
+MOBILE_BASE_TRAVEL = 4.0
+
+
+def mobile_manipulator_urdf(
+    arm: RobotModel,
+    path: Path,
+    platform_size: tuple[float, float, float] = MOBILE_PLATFORM_SIZE,
+    arm_offset: float = MOBILE_ARM_OFFSET,
+    travel: float = MOBILE_BASE_TRAVEL,
+) -> Path:
+    """Write a URDF of ``arm`` on an omnidirectional platform.
+
+    The platform is three ordinary joints from the root link
+    ``mobile_base``: prismatic ``base_x`` and ``base_y`` (+-``travel``) and
+    revolute ``base_yaw`` (+-2 pi), then a link ``platform`` with a box as
+    visual and collision geometry, its bottom on the root's z = 0, and the
+    arm's root fixed on its top face, ``arm_offset`` forward of its centre.
+    """
+    source = ET.parse(arm.urdf_path).getroot()
+    robot = ET.Element("robot", {"name": f"{arm.name}_mobile"})
+    sx, sy, sz = platform_size
+
+    def joint(name: str, kind: str, parent: str, child: str, axis: str, lo: float, hi: float) -> None:
+        element = ET.SubElement(robot, "joint", {"name": name, "type": kind})
+        ET.SubElement(element, "parent", {"link": parent})
+        ET.SubElement(element, "child", {"link": child})
+        ET.SubElement(element, "origin", {"xyz": "0 0 0", "rpy": "0 0 0"})
+        ET.SubElement(element, "axis", {"xyz": axis})
+        ET.SubElement(element, "limit", {"lower": repr(lo), "upper": repr(hi), "effort": "100", "velocity": "1"})
+
+    for name in ("mobile_base", "base_x_link", "base_y_link"):
+        ET.SubElement(robot, "link", {"name": name})
+    joint("base_x", "prismatic", "mobile_base", "base_x_link", "1 0 0", -travel, travel)
+    joint("base_y", "prismatic", "base_x_link", "base_y_link", "0 1 0", -travel, travel)
+    joint("base_yaw", "revolute", "base_y_link", "platform", "0 0 1", -2 * math.pi, 2 * math.pi)
+    platform = ET.SubElement(robot, "link", {"name": "platform"})
+    for tag in ("visual", "collision"):
+        element = ET.SubElement(platform, tag)
+        ET.SubElement(element, "origin", {"xyz": f"0 0 {0.5 * sz!r}", "rpy": "0 0 0"})
+        geometry = ET.SubElement(element, "geometry")
+        ET.SubElement(geometry, "box", {"size": f"{sx!r} {sy!r} {sz!r}"})
+    for element in source:
+        if element.tag in ("transmission", "gazebo"):
+            continue
+        robot.append(element)
+    for mesh in robot.iter("mesh"):
+        filename = mesh.get("filename")
+        if filename:
+            mesh.set("filename", str(resolve_mesh_filename(filename, arm.urdf_path.parent)))
+    fix = ET.SubElement(robot, "joint", {"name": "platform_to_arm", "type": "fixed"})
+    ET.SubElement(fix, "parent", {"link": "platform"})
+    ET.SubElement(fix, "child", {"link": arm.root_link})
+    ET.SubElement(fix, "origin", {"xyz": f"{arm_offset!r} 0 {sz!r}", "rpy": "0 0 0"})
+    tree = ET.ElementTree(robot)
+    ET.indent(tree)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_suffix(".tmp")
+    tree.write(tmp, encoding="unicode", xml_declaration=True)
+    tmp.replace(path)
+    return path
+
+
+@register_robot_model("kinova_mobile")
+def _kinova_mobile() -> RobotModel:
+    # The Jaco2 on an omnidirectional platform (experiment V-A): base joints
+    # x, y, yaw, then the arm's six joints.
+    import tempfile
+
+    from dtamp import _config
+
+    arm = get_builtin_model("kinova")
+    folder = _config.cache_dir()
+    folder = (folder / "robots") if folder is not None else Path(tempfile.mkdtemp(prefix="dtamp-robots-"))
+    path = mobile_manipulator_urdf(arm, folder / "kinova_mobile.urdf")
+    return load_robot_model(
+        path,
+        flange_link=arm.flange_link,
+        ee_offset=arm.ee_offset,
+        name="kinova_mobile",
+        default_rest=np.concatenate([np.zeros(3), arm.default_rest]),
+    )

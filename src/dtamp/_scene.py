@@ -106,6 +106,39 @@ class SurfaceSpec:
         return self.extent is not None
 
 
+@dataclasses.dataclass(frozen=True, eq=False)
+class ObstacleSpec:
+    """A fixed box the robots and objects must not penetrate.
+
+    With ``support`` its top face is also a resting surface (a table).
+    """
+
+    name: str
+    size: np.ndarray
+    pose: Pose
+    support: bool = False
+
+    @property
+    def half(self) -> np.ndarray:
+        """Half extents."""
+        return 0.5 * self.size
+
+
+@dataclasses.dataclass(frozen=True)
+class CollisionSettings:
+    """Collision avoidance (section IV-C): constraint C_collision >= 0.
+
+    ``margin`` is the clearance kept between robots and anything else;
+    objects may touch obstacles and each other (``object_margin``).
+    """
+
+    enabled: bool = True
+    samples_per_segment: int = 11
+    margin: float = 0.01
+    object_margin: float = 0.0
+    self_collision: bool = True
+
+
 @dataclasses.dataclass(frozen=True)
 class ObjectiveWeights:
     """beta1..beta3 of the paper's objective, plus optional object terms."""
@@ -171,6 +204,8 @@ class Scene:
     objective: ObjectiveWeights
     penalty: PenaltySettings
     solver: SolverSettings
+    obstacles: tuple[ObstacleSpec, ...] = ()
+    collision: CollisionSettings = CollisionSettings()
 
     @property
     def segments(self) -> int:
@@ -400,6 +435,8 @@ def _read_dataclass(reader: _Reader, node: Any, field: str, cls: type) -> Any:
     result = cls(**values)
     if cls is SolverSettings and result.object_init not in ("hold_then_goal", "linear"):
         raise reader.fail(_join(field, "object_init"), "must be 'hold_then_goal' or 'linear'")
+    if cls is CollisionSettings and result.samples_per_segment < 2:
+        raise reader.fail(_join(field, "samples_per_segment"), "must be >= 2 (both ends of every segment)")
     if cls is SolverSettings and result.initial_weight > 1.0:
         raise reader.fail(_join(field, "initial_weight"), "must be <= 1 (negative: 1 / number of robots)")
     if cls is PenaltySettings:
@@ -413,7 +450,40 @@ def _read_dataclass(reader: _Reader, node: Any, field: str, cls: type) -> Any:
     return result
 
 
-_TOP_KEYS = {"name", "horizon", "nodes", "robots", "objects", "surfaces", "objective", "penalty", "solver"}
+_TOP_KEYS = {
+    "name",
+    "horizon",
+    "nodes",
+    "robots",
+    "objects",
+    "surfaces",
+    "obstacles",
+    "collision",
+    "objective",
+    "penalty",
+    "solver",
+}
+
+
+def _read_obstacle(reader: _Reader, node: Any, field: str) -> ObstacleSpec:
+    node = reader.mapping(node, field, {"name", "size", "pose", "support"}, {"name", "size", "pose"})
+    obstacle = ObstacleSpec(
+        name=reader.string(node["name"], _join(field, "name")),
+        size=reader.vector(node["size"], _join(field, "size"), 3, positive=True),
+        pose=reader.pose(node["pose"], _join(field, "pose")),
+        support=reader.boolean(node["support"], _join(field, "support")) if "support" in node else False,
+    )
+    if obstacle.support and abs(abs(obstacle.pose.rotation[2, 2]) - 1.0) > 1e-9:
+        raise reader.fail(_join(field, "pose"), "a support obstacle must be upright (rotated about z only)")
+    return obstacle
+
+
+def _support_surface(obstacle: ObstacleSpec) -> SurfaceSpec:
+    """The top face of an upright box as a resting surface (its xy bounding rectangle)."""
+    rot = obstacle.pose.rotation
+    extent = np.abs(rot[:2, :2]) @ obstacle.size[:2]
+    top = obstacle.pose.position[2] + 0.5 * obstacle.size[2]
+    return SurfaceSpec(name=obstacle.name, height=float(top), center=obstacle.pose.position[:2].copy(), extent=extent)
 
 
 def parse_scene(document: Any, file: str = "<string>", base_dir: Path | None = None) -> Scene:
@@ -441,6 +511,12 @@ def parse_scene(document: Any, file: str = "<string>", base_dir: Path | None = N
     if not isinstance(surfaces_node, list) or not surfaces_node:
         raise reader.fail("surfaces", "expected a non-empty list of surfaces")
     surfaces = [_read_surface(reader, s, f"surfaces[{k}]") for k, s in enumerate(surfaces_node)]
+    obstacles_node = doc.get("obstacles", [])
+    if not isinstance(obstacles_node, list):
+        raise reader.fail("obstacles", "expected a list of obstacles")
+    obstacles = [_read_obstacle(reader, o, f"obstacles[{k}]") for k, o in enumerate(obstacles_node)]
+    _unique_names(reader, obstacles, "obstacles")
+    surfaces += [_support_surface(o) for o in obstacles if o.support]
     _unique_names(reader, robots, "robots")
     _unique_names(reader, objects, "objects")
     _unique_names(reader, surfaces, "surfaces")
@@ -458,8 +534,11 @@ def parse_scene(document: Any, file: str = "<string>", base_dir: Path | None = N
         objective=_read_dataclass(reader, doc.get("objective", {}), "objective", ObjectiveWeights),
         penalty=_read_dataclass(reader, doc.get("penalty", {}), "penalty", PenaltySettings),
         solver=_read_dataclass(reader, doc.get("solver", {}), "solver", SolverSettings),
+        obstacles=tuple(obstacles),
+        collision=_read_dataclass(reader, doc.get("collision", {}), "collision", CollisionSettings),
     )
     _check_resting_poses(reader, scene)
+    _check_obstacles(reader, scene)
     if scene.solver.check_reachability:
         _check_reachability(reader, scene)
     return scene
@@ -487,6 +566,38 @@ def _check_resting_poses(reader: _Reader, scene: Scene) -> None:
                     _join(field, "position"),
                     f"z = {pose.position[2]:.4g} does not rest on the surface below (expected z = {expected:.4g}: "
                     f"surface at {height:.4g} plus half the object's height {0.5 * obj.size[axis]:.4g})",
+                )
+
+
+def _check_obstacles(reader: _Reader, scene: Scene) -> None:
+    """Starts and goals must not be inside an obstacle, nor robots at rest."""
+    from dtamp._collision_np import box_box_penetration
+
+    for k, obj in enumerate(scene.objects):
+        for which in ("start", "goal"):
+            pose: Pose = getattr(obj, which)
+            for obstacle in scene.obstacles:
+                depth = box_box_penetration(
+                    pose.rotation, pose.position, 0.5 * obj.size,
+                    obstacle.pose.rotation, obstacle.pose.position, obstacle.half,
+                )
+                if depth > 1e-3:
+                    raise reader.fail(
+                        f"objects[{k}].{which}.position",
+                        f"object '{obj.name}' is {1000 * depth:.0f} mm inside obstacle '{obstacle.name}' there",
+                    )
+    if not (scene.collision.enabled and scene.obstacles):
+        return
+    from dtamp._collision_model import robot_obstacle_penetration
+
+    for k, robot in enumerate(scene.robots):
+        for obstacle in scene.obstacles:
+            depth, link = robot_obstacle_penetration(robot.model, robot.mount.matrix(), robot.rest, obstacle)
+            if depth > 1e-3:
+                raise reader.fail(
+                    f"robots[{k}].mount",
+                    f"robot '{robot.name}' at its rest pose is {1000 * depth:.0f} mm inside obstacle "
+                    f"'{obstacle.name}' (link {link})",
                 )
 
 

@@ -79,6 +79,12 @@ class ResidualFamily:
     weight: float = 1.0
     subjects: tuple[str, ...] = ()
     times: np.ndarray | None = None
+    #: Identifies constants the residual closes over that are not in
+    #: ``params`` (pair lists, say), for the compiled-kernel cache.
+    key: str = ""
+    #: ``rev`` (reverse mode), ``fwd`` (forward mode) or ``auto``: forward
+    #: when a residual has more rows than gathered variables.
+    jacobian: str = "auto"
 
     @property
     def instances(self) -> int:
@@ -253,9 +259,16 @@ class Problem:
             (jnp.asarray(f.indices.astype(np.int32)), jax.tree_util.tree_map(jnp.asarray, f.params))
             for f in self.families
         )
-        self._spec = tuple((f.residual, f.kind, float(f.weight)) for f in self.families)
         self._rows_per_instance = {id(f): self._family_rows(f) for f in self.families}
+        self._spec = tuple(
+            (f.residual, f.kind, float(f.weight), self._jacobian_mode(f)) for f in self.families
+        )
         self.rows = int(sum(f.instances * self._rows_per_instance[id(f)] for f in self.families))
+
+    def _jacobian_mode(self, fam: ResidualFamily) -> str:
+        if fam.jacobian != "auto":
+            return fam.jacobian
+        return "fwd" if self._rows_per_instance[id(fam)] > fam.indices.shape[1] else "rev"
 
     @staticmethod
     def _family_rows(fam: ResidualFamily) -> int:
@@ -316,7 +329,15 @@ class Problem:
         for fam, (idx, params) in zip(self.families, self._data, strict=True):
             leaves = [(tuple(a.shape), str(a.dtype)) for a in jax.tree_util.tree_leaves(params)]
             parts.append(
-                (fam.name, fam.kind, fam.weight, tuple(idx.shape), str(jax.tree_util.tree_structure(params)), leaves)
+                (
+                    fam.name,
+                    fam.kind,
+                    fam.weight,
+                    fam.key,
+                    tuple(idx.shape),
+                    str(jax.tree_util.tree_structure(params)),
+                    leaves,
+                )
             )
         return _kernel_cache.digest(repr(parts))
 
@@ -360,14 +381,15 @@ class Problem:
         return details
 
 
-def _family_terms(residual, kind, weight, x, penalty, idx, params):
+def _family_terms(residual, kind, weight, mode, x, penalty, idx, params):
     """Values, scaled residuals and their Jacobian for one family."""
 
     def with_aux(local, p):
         value = residual(local, p)
         return value, value
 
-    jac, value = jax.vmap(jax.jacrev(with_aux, has_aux=True))(x[idx], params)
+    differentiate = jax.jacfwd if mode == "fwd" else jax.jacrev
+    jac, value = jax.vmap(differentiate(with_aux, has_aux=True))(x[idx], params)
     if kind == "objective":
         scale = jnp.sqrt(weight)
         return value, scale * value, scale * jac
@@ -387,8 +409,8 @@ def _linearize_impl(spec, x, penalty, data, scatter, size, nnz):
     grad = jnp.zeros(size)
     hess = jnp.zeros(nnz)
     raw = []
-    for (residual, kind, weight), (idx, params), (run_idx, target) in zip(spec, data, scatter, strict=True):
-        value, r, jac = _family_terms(residual, kind, weight, x, penalty, idx, params)
+    for (residual, kind, weight, mode), (idx, params), (run_idx, target) in zip(spec, data, scatter, strict=True):
+        value, r, jac = _family_terms(residual, kind, weight, mode, x, penalty, idx, params)
         cost = cost + jnp.sum(r * r)
         # Stack the rows of each run of instances that share their variables.
         runs, local = run_idx.shape
@@ -410,7 +432,7 @@ def _linearize_impl(spec, x, penalty, data, scatter, size, nnz):
 def _cost_impl(spec, x, penalty, data):
     total = jnp.zeros(())
     objective = jnp.zeros(())
-    for (residual, kind, weight), (idx, params) in zip(spec, data, strict=True):
+    for (residual, kind, weight, _mode), (idx, params) in zip(spec, data, strict=True):
         value = jax.vmap(residual)(x[idx], params)
         if kind == "objective":
             part = weight * jnp.sum(value * value)
@@ -424,13 +446,16 @@ def _cost_impl(spec, x, penalty, data):
 
 
 def _run_length(indices: np.ndarray) -> int:
-    """Largest c in (3, 2) such that instances come in runs of c identical index rows, else 1."""
+    """c such that instances come in runs of c identical index rows (the
+    points of one segment), else 1."""
     count = indices.shape[0]
-    for run in (3, 2):
-        if count % run == 0:
-            grouped = indices.reshape(count // run, run, -1)
-            if np.array_equal(grouped, np.broadcast_to(grouped[:, :1], grouped.shape)):
-                return run
+    run = 1
+    while run < count and np.array_equal(indices[run], indices[0]):
+        run += 1
+    if run > 1 and count % run == 0:
+        grouped = indices.reshape(count // run, run, -1)
+        if np.array_equal(grouped, np.broadcast_to(grouped[:, :1], grouped.shape)):
+            return run
     return 1
 
 

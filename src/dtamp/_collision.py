@@ -1,0 +1,200 @@
+"""Signed distances between collision primitives, differentiable in JAX.
+
+Primitives: spheres (a capsule whose two end points coincide), capsules
+(segment ``a``-``b`` swept by a sphere of radius ``r``), boxes (rotation
+``R``, centre ``p``, half extents ``h``) and half-spaces (``n . x >= offset``).
+
+How each pair is computed (all functions take one instance; vmap them):
+
+* **capsule-capsule**: closed form. The closest points of the two axes
+  (Ericson's segment-segment algorithm) are found on constants and the
+  distance differentiated at those fixed parameters, which by the envelope
+  theorem is the exact gradient; minus the radii, negative in penetration.
+* **capsule-box**: an *inner solve*. The signed distance from a point of the
+  axis to the box is a convex function of the axis parameter ``t`` in
+  [0, 1], so a fixed number of golden-section steps finds its minimiser
+  ``t*``; the value is re-evaluated at ``stop_gradient(t*)`` (again exact by
+  the envelope theorem). Minus the radius; in penetration it is minus the
+  depth of the axis's deepest point inside the box, minus the radius.
+* **box-box**: the separating-axis theorem over the 15 axes (3 face normals
+  of each box and their 9 cross products). Each axis gives the gap between
+  the boxes' projections; the largest gap is a lower bound on the distance
+  when the boxes are apart and minus the penetration depth when they
+  overlap. The maximum is smoothed by a log-sum-exp of temperature
+  ``BOX_SMOOTHING`` minus ``BOX_SMOOTHING * log(15)``, which keeps it a
+  lower bound (conservative) and within ``BOX_SMOOTHING * log(4)`` of the
+  hard maximum when two faces touch.
+* **box-half-space** and **capsule-half-space**: closed forms.
+
+Where the gradient is not defined: the distance between two segments that
+intersect (their axes cross), a sphere centre exactly on the other segment,
+a point on the medial surface inside a box (the maximum over the faces ties),
+and box-box axes that tie or are parallel edges (those cross axes are
+dropped). Norms are computed as ``sqrt(|v|^2 + 1e-18)`` so that these sets
+give finite values and subgradients instead of NaN.
+"""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from jaxtyping import Array, Float
+
+__all__ = [
+    "BOX_SMOOTHING",
+    "box_box_distance",
+    "box_halfspace_distance",
+    "capsule_box_distance",
+    "capsule_capsule_distance",
+    "capsule_halfspace_distance",
+    "point_box_distance",
+    "point_segment_distance",
+]
+
+#: Temperature (m) of the smooth maximum over the separating axes of two boxes.
+BOX_SMOOTHING = 5e-4
+#: Golden-section steps of the inner solves: the bracket shrinks to 0.618^k.
+INNER_STEPS = 28
+_GOLDEN = (np.sqrt(5.0) - 1.0) / 2.0
+
+Vec3 = Float[Array, "3"]
+
+
+def _norm(v: jax.Array) -> jax.Array:
+    return jnp.sqrt(jnp.sum(v * v, axis=-1) + 1e-18)
+
+
+def point_segment_distance(p: Vec3, a: Vec3, b: Vec3) -> jax.Array:
+    """Distance from point ``p`` to the segment ``a``-``b``."""
+    ab = b - a
+    t = jnp.clip(jnp.dot(p - a, ab) / (jnp.dot(ab, ab) + 1e-18), 0.0, 1.0)
+    return _norm(p - (a + t * ab))
+
+
+def point_box_distance(p: Vec3, rotation: Float[Array, "3 3"], center: Vec3, half: Vec3) -> jax.Array:
+    """Signed distance from a point to a box (negative inside)."""
+    local = rotation.T @ (p - center)
+    q = jnp.abs(local) - half
+    outside = _norm(jnp.maximum(q, 0.0))
+    inside = jnp.minimum(jnp.max(q), 0.0)
+    return outside + inside
+
+
+def _golden_minimise(f, steps: int = INNER_STEPS) -> jax.Array:
+    """Minimiser in [0, 1] of a convex scalar function (no gradient flows)."""
+
+    def body(_, bracket):
+        lo, hi = bracket
+        left = hi - _GOLDEN * (hi - lo)
+        right = lo + _GOLDEN * (hi - lo)
+        go_left = f(left) < f(right)
+        return jnp.where(go_left, lo, left), jnp.where(go_left, right, hi)
+
+    lo, hi = jax.lax.fori_loop(0, steps, body, (jnp.zeros(()), jnp.ones(())))
+    t = 0.5 * (lo + hi)
+    # The minimum of a convex function on [0, 1] may sit at an end point.
+    candidates = jnp.stack([jnp.zeros(()), t, jnp.ones(())])
+    values = jax.vmap(f)(candidates)
+    return candidates[jnp.argmin(values)]
+
+
+def _segment_min(distance_at, a: Vec3, b: Vec3, *shape: jax.Array) -> jax.Array:
+    """min over t of ``distance_at(a + t (b - a), *shape)`` by an inner solve.
+
+    The minimiser is found on constants (no tangents flow through the loop,
+    which keeps forward- and reverse-mode Jacobians cheap), then the value
+    is taken at it with gradients (the envelope theorem).
+    """
+    a0, b0 = jax.lax.stop_gradient(a), jax.lax.stop_gradient(b)
+    shape0 = jax.lax.stop_gradient(shape)
+    t = _golden_minimise(lambda s: distance_at(a0 + s * (b0 - a0), *shape0))
+    return distance_at(a + t * (b - a), *shape)
+
+
+def segment_closest_parameters(a1: Vec3, b1: Vec3, a2: Vec3, b2: Vec3) -> tuple[jax.Array, jax.Array]:
+    """Parameters (s, t) in [0, 1]^2 of the closest points of two segments.
+
+    Ericson, Real-Time Collision Detection, 5.1.9, written without branches;
+    degenerate segments (points) and parallel segments are handled.
+    """
+    d1, d2, r = b1 - a1, b2 - a2, a1 - a2
+    a, e, f = jnp.dot(d1, d1), jnp.dot(d2, d2), jnp.dot(d2, r)
+    c, b = jnp.dot(d1, r), jnp.dot(d1, d2)
+    tiny = 1e-12
+    denom = a * e - b * b
+    safe_a, safe_e = jnp.maximum(a, tiny), jnp.maximum(e, tiny)
+    # General case: s from the unclamped solution (0 when parallel), then t.
+    s = jnp.where(denom > tiny * jnp.maximum(a * e, tiny), jnp.clip((b * f - c * e) / jnp.maximum(denom, tiny), 0.0, 1.0), 0.0)
+    t = (b * s + f) / safe_e
+    s = jnp.where(t < 0.0, jnp.clip(-c / safe_a, 0.0, 1.0), jnp.where(t > 1.0, jnp.clip((b - c) / safe_a, 0.0, 1.0), s))
+    t = jnp.clip(t, 0.0, 1.0)
+    # Degenerate segments.
+    point1, point2 = a <= tiny, e <= tiny
+    s = jnp.where(point1, 0.0, jnp.where(point2, jnp.clip(-c / safe_a, 0.0, 1.0), s))
+    t = jnp.where(point2, 0.0, jnp.where(point1, jnp.clip(f / safe_e, 0.0, 1.0), t))
+    return s, t
+
+
+def capsule_capsule_distance(
+    a1: Vec3, b1: Vec3, r1: jax.Array, a2: Vec3, b2: Vec3, r2: jax.Array
+) -> jax.Array:
+    """Signed distance between two capsules (spheres when a == b).
+
+    Closed form: the closest points of the two axes, found on constants and
+    differentiated at fixed parameters (exact by the envelope theorem).
+    """
+    s, t = jax.lax.stop_gradient(segment_closest_parameters(a1, b1, a2, b2))
+    return _norm(a1 + s * (b1 - a1) - a2 - t * (b2 - a2)) - r1 - r2
+
+
+def capsule_box_distance(
+    a: Vec3, b: Vec3, radius: jax.Array, rotation: Float[Array, "3 3"], center: Vec3, half: Vec3
+) -> jax.Array:
+    """Signed distance between a capsule and a box."""
+    return _segment_min(point_box_distance, a, b, rotation, center, half) - radius
+
+
+def capsule_halfspace_distance(
+    a: Vec3, b: Vec3, radius: jax.Array, normal: Vec3, offset: jax.Array
+) -> Float[Array, "2"]:
+    """Signed distances of both capsule ends to ``normal . x = offset``.
+
+    Two values: the minimum over the segment is at one of its ends, and two
+    smooth rows serve a least-squares solver better than their minimum.
+    """
+    return jnp.stack([jnp.dot(normal, a), jnp.dot(normal, b)]) - offset - radius
+
+
+def box_halfspace_distance(
+    rotation: Float[Array, "3 3"], center: Vec3, half: Vec3, normal: Vec3, offset: jax.Array
+) -> jax.Array:
+    """Signed distance between a box and a half-space (exact)."""
+    support = jnp.sum(half * jnp.abs(rotation.T @ normal))
+    return jnp.dot(normal, center) - offset - support
+
+
+def box_box_distance(
+    rotation1: Float[Array, "3 3"],
+    center1: Vec3,
+    half1: Vec3,
+    rotation2: Float[Array, "3 3"],
+    center2: Vec3,
+    half2: Vec3,
+) -> jax.Array:
+    """Smoothed separating-axis signed distance between two boxes (a lower bound)."""
+    face_axes = jnp.concatenate([rotation1.T, rotation2.T], axis=0)  # rows: unit axes
+    cross = jnp.cross(rotation1.T[:, None, :], rotation2.T[None, :, :]).reshape(9, 3)
+    cross_norm = _norm(cross)
+    # Parallel edges give a zero cross product: that axis separates nothing new.
+    usable = cross_norm > 1e-6
+    axes = jnp.concatenate([face_axes, cross / jnp.maximum(cross_norm, 1e-6)[:, None]], axis=0)
+    offset = center2 - center1
+    gaps = (
+        jnp.abs(axes @ offset)
+        - jnp.abs(axes @ rotation1) @ half1
+        - jnp.abs(axes @ rotation2) @ half2
+    )
+    gaps = jnp.where(jnp.concatenate([jnp.ones(6, bool), usable]), gaps, -1e3)
+    tau = BOX_SMOOTHING
+    return tau * jax.nn.logsumexp(gaps / tau) - tau * np.log(15.0)
