@@ -488,10 +488,13 @@ def _panda() -> RobotModel:
 
 @register_robot_model("kinova")
 def _kinova() -> RobotModel:
-    # The Jaco2 j2s6s200 end-effector frame sits between the finger tips.
+    # The Jaco2 j2s6s200 end-effector frame sits between the finger tips, its
+    # x axis pointing out of the hand; turn it so that z is the approach axis
+    # (dtamp's convention for every gripper).
     return load_robot_model(
         example_robot_data_dir() / "robots/kinova_description/robots/kinova.urdf",
         flange_link="j2s6s200_end_effector",
+        ee_offset=offset_matrix((0.0, 0.0, 0.0), (0.0, math.pi / 2, 0.0)),
         name="kinova",
         default_rest=np.array([0.0, 2.9, 1.3, -2.07, 1.4, 0.0]),
     )

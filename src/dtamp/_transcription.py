@@ -85,6 +85,10 @@ class ResidualFamily:
     #: ``rev`` (reverse mode), ``fwd`` (forward mode) or ``auto``: forward
     #: when a residual has more rows than gathered variables.
     jacobian: str = "auto"
+    #: Optional ``linearize(local, params) -> (value, jacobian)`` replacing
+    #: autodiff of the whole residual (a family that knows its structure,
+    #: such as collisions, chains small Jacobians itself).
+    linearize: Callable[[jax.Array, Any], tuple[jax.Array, jax.Array]] | None = None
 
     @property
     def instances(self) -> int:
@@ -261,7 +265,7 @@ class Problem:
         )
         self._rows_per_instance = {id(f): self._family_rows(f) for f in self.families}
         self._spec = tuple(
-            (f.residual, f.kind, float(f.weight), self._jacobian_mode(f)) for f in self.families
+            (f.residual, f.kind, float(f.weight), f.linearize or self._jacobian_mode(f)) for f in self.families
         )
         self.rows = int(sum(f.instances * self._rows_per_instance[id(f)] for f in self.families))
 
@@ -388,8 +392,11 @@ def _family_terms(residual, kind, weight, mode, x, penalty, idx, params):
         value = residual(local, p)
         return value, value
 
-    differentiate = jax.jacfwd if mode == "fwd" else jax.jacrev
-    jac, value = jax.vmap(differentiate(with_aux, has_aux=True))(x[idx], params)
+    if callable(mode):
+        value, jac = jax.vmap(mode)(x[idx], params)
+    else:
+        differentiate = jax.jacfwd if mode == "fwd" else jax.jacrev
+        jac, value = jax.vmap(differentiate(with_aux, has_aux=True))(x[idx], params)
     if kind == "objective":
         scale = jnp.sqrt(weight)
         return value, scale * value, scale * jac

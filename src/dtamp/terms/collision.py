@@ -12,30 +12,43 @@ primitives, so the work grows linearly with pairs x samples:
 * ``object_collision``: robot primitives against an object's box. The
   primitives on a robot's last body (the hand, which must touch what it
   grasps) are switched off smoothly by the association weights: their rows
-  are ``(1 - omega) (d - margin)`` with ``omega = 1 - prod(1 - w)`` over the
-  segment's weight and its neighbours', so the hand may close on an object
-  during the segment before a pick, while it holds it, and the segment after
-  a place. Every other link keeps clear of every object at all times.
+  are ``(1 - omega) (d - margin)`` with
+  ``1 - omega = prod (1 - min(2 w, 1))^2`` over the segment's weight and its
+  neighbours'. The switch is fully off once the robot holds the object
+  (``w >= 1/2``, the rule of the plan's events) on the segment or a
+  neighbouring one, so the hand may close on an object during the segment
+  before a pick, while it holds it, and during the segment after a place;
+  it is fully on at ``w = 0``. Every other link keeps clear of every object
+  at all times.
 * ``object_environment_collision`` and ``object_object_collision``: object
   boxes against obstacles, the floor and each other (``object_margin``,
   default 0: objects may touch, not penetrate).
 
 Pairs that can never come close are pruned when the problem is built: a
 primitive can be no farther from its robot's root than the chain's reach to
-its body plus its own extent (:meth:`CollisionModel.bound`), and
-robot-floor pairs closer than the margin in 95% of random configurations
-(a base standing on the floor) are structural and dropped.
+its body plus its own extent (:meth:`CollisionModel.bound`); robot-floor
+pairs closer than the margin in 95% of random configurations (a base standing
+on the floor) are structural and dropped.
+
+Jacobians are assembled by the chain rule rather than by differentiating the
+whole residual: forward-mode autodiff of each body's world geometry (capsule
+end points, box poses) over its own variables, times the gradient of each
+pair's distance with respect to the few geometry values it reads. That is
+one geometry Jacobian per instance instead of one pass through every pair
+per variable.
 """
 
 from __future__ import annotations
 
 import dataclasses
+from collections.abc import Callable
 from typing import Any
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 
+from dtamp import _hermite
 from dtamp._collision import (
     box_box_distance,
     box_halfspace_distance,
@@ -43,78 +56,234 @@ from dtamp._collision import (
     capsule_capsule_distance,
     capsule_halfspace_distance,
 )
-from dtamp._collision_model import (
-    CollisionModel,
-    _random_configurations,
-    collision_model,
-    point_box_distance_np,
-)
+from dtamp._collision_model import CollisionModel, _random_configurations, collision_model, point_box_distance_np
 from dtamp._robot import RobotModel
+from dtamp._rotations import rotvec_to_matrix
 from dtamp._transcription import ResidualFamily, TranscriptionContext, register_term
-from dtamp.terms._common import object_frame, spline_point
 
 Prim = tuple[str, int]
+_UP = np.array([0.0, 0.0, 1.0])
 
 
-def robot_geometry(model: RobotModel, cm: CollisionModel, q: jax.Array, mount: jax.Array) -> dict[str, jax.Array]:
-    """World capsules and boxes of a robot at configuration ``q``."""
-    frames = model.body_frames(q, mount)
-    rot = jnp.stack([r for r, _ in frames])
-    pos = jnp.stack([p for _, p in frames])
-    cb, bb = cm.capsule_body, cm.box_body
-    return {
-        "a": jnp.einsum("kij,kj->ki", rot[cb], cm.capsule_a) + pos[cb],
-        "b": jnp.einsum("kij,kj->ki", rot[cb], cm.capsule_b) + pos[cb],
-        "r": jnp.asarray(cm.capsule_radius),
-        "R": rot[bb] @ cm.box_rotation,
-        "p": jnp.einsum("kij,kj->ki", rot[bb], cm.box_center) + pos[bb],
-        "h": jnp.asarray(cm.box_half),
-    }
+# ---------------------------------------------------------------------------
+# Pair kernels on gathered geometry values.
 
 
-def box_geometry(rotation: jax.Array, center: jax.Array, half: Any) -> dict[str, jax.Array]:
-    """Geometry of one box (an object or an obstacle)."""
-    empty = jnp.zeros((0, 3))
-    return {"a": empty, "b": empty, "r": jnp.zeros(0), "R": rotation[None], "p": center[None], "h": jnp.asarray(half)[None]}
+def _cc(v, c):
+    return capsule_capsule_distance(v[0:3], v[3:6], c[0], v[6:9], v[9:12], c[1])
 
 
-def pair_distances(g1: dict, g2: dict, pairs: tuple[tuple[Prim, Prim], ...]) -> jax.Array:
-    """Signed distances of the given primitive pairs, one per pair, in order."""
-    by_kind: dict[tuple[str, str], list[int]] = {}
-    for n, (p1, p2) in enumerate(pairs):
-        by_kind.setdefault((p1[0], p2[0]), []).append(n)
-    values, order = [], []
-    for (k1, k2), rows in by_kind.items():
-        i = np.array([pairs[n][0][1] for n in rows])
-        j = np.array([pairs[n][1][1] for n in rows])
-        if k1 == "capsule" and k2 == "capsule":
-            d = jax.vmap(capsule_capsule_distance)(g1["a"][i], g1["b"][i], g1["r"][i], g2["a"][j], g2["b"][j], g2["r"][j])
-        elif k1 == "capsule":
-            d = jax.vmap(capsule_box_distance)(g1["a"][i], g1["b"][i], g1["r"][i], g2["R"][j], g2["p"][j], g2["h"][j])
-        elif k2 == "capsule":
-            d = jax.vmap(capsule_box_distance)(g2["a"][j], g2["b"][j], g2["r"][j], g1["R"][i], g1["p"][i], g1["h"][i])
-        else:
-            d = jax.vmap(box_box_distance)(g1["R"][i], g1["p"][i], g1["h"][i], g2["R"][j], g2["p"][j], g2["h"][j])
-        values.append(d)
-        order.extend(rows)
-    stacked = jnp.concatenate(values)
-    return stacked[np.argsort(np.array(order))]
+def _cb(v, c):
+    return capsule_box_distance(v[0:3], v[3:6], c[0], v[6:15].reshape(3, 3), v[15:18], c[1:4])
 
 
-def floor_distances(g: dict, prims: tuple[Prim, ...], height: float) -> jax.Array:
-    """Signed distances of primitives above the plane z = height (capsules give two rows)."""
-    up = jnp.array([0.0, 0.0, 1.0])
-    rows = []
-    for kind, k in prims:
-        if kind == "capsule":
-            rows.append(capsule_halfspace_distance(g["a"][k], g["b"][k], g["r"][k], up, height))
-        else:
-            rows.append(box_halfspace_distance(g["R"][k], g["p"][k], g["h"][k], up, height)[None])
-    return jnp.concatenate(rows)
+def _bb(v, c):
+    return box_box_distance(v[0:9].reshape(3, 3), v[9:12], c[0:3], v[12:21].reshape(3, 3), v[21:24], c[3:6])
+
+
+def _cf(v, c):
+    return capsule_halfspace_distance(v[0:3], v[3:6], c[0], jnp.asarray(_UP), c[1])
+
+
+def _bf(v, c):
+    return box_halfspace_distance(v[0:9].reshape(3, 3), v[9:12], c[0:3], jnp.asarray(_UP), c[3])[None]
+
+
+_KERNELS: dict[str, Callable] = {"cc": _cc, "cb": _cb, "bb": _bb, "cf": _cf, "bf": _bf}
+
+
+# ---------------------------------------------------------------------------
+# Sources of geometry: robots and objects (variable), obstacles (constant).
+
+
+@dataclasses.dataclass(frozen=True)
+class _Source:
+    """One body set whose world geometry is a slice of the flat vector G."""
+
+    kind: str  # "robot" | "object" | "obstacles"
+    index: int  # robot or object index (unused for obstacles)
+    param: str  # name of the robot's mount in params
+    local: tuple[int, int]  # slice of the gathered variables it depends on
+    offset: int  # where its values start in G
+    capsules: int
+    boxes: int
+
+    @property
+    def size(self) -> int:
+        return 6 * self.capsules + 12 * self.boxes
+
+    def capsule_index(self, k: int) -> np.ndarray:
+        base = self.offset
+        return np.concatenate([base + 3 * k + np.arange(3), base + 3 * self.capsules + 3 * k + np.arange(3)])
+
+    def box_index(self, k: int) -> np.ndarray:
+        base = self.offset + 6 * self.capsules
+        return np.concatenate([base + 9 * k + np.arange(9), base + 9 * self.boxes + 3 * k + np.arange(3)])
+
+
+@dataclasses.dataclass(frozen=True, eq=False)
+class _Pairs:
+    """Static description of a family's rows: per kernel, gathers and constants."""
+
+    gathers: dict[str, np.ndarray]  # kernel -> [P, k] indices into G
+    constants: dict[str, np.ndarray]  # kernel -> [P, c]
+    switched: np.ndarray  # per row: multiplied by the hand switch
+    rows: int
+
+
+class _PairsBuilder:
+    def __init__(self) -> None:
+        self.items: dict[str, list[tuple[np.ndarray, list[float], bool]]] = {k: [] for k in _KERNELS}
+
+    def add(self, kernel: str, gather: np.ndarray, constants: list[float], switched: bool = False) -> None:
+        self.items[kernel].append((gather, constants, switched))
+
+    def build(self) -> _Pairs:
+        gathers, constants, switched = {}, {}, []
+        rows = 0
+        for kernel, items in self.items.items():
+            if not items:
+                continue
+            gathers[kernel] = np.array([g for g, _, _ in items], dtype=np.int32)
+            constants[kernel] = np.array([c for _, c, _ in items], dtype=float)
+            per = 2 if kernel == "cf" else 1
+            for _, _, s in items:
+                switched.extend([s] * per)
+            rows += per * len(items)
+        return _Pairs(gathers, constants, np.array(switched, dtype=bool), rows)
+
+    def __len__(self) -> int:
+        return sum(len(v) for v in self.items.values())
+
+
+def _pair_values(pairs: _Pairs, geometry: jax.Array) -> jax.Array:
+    out = []
+    for kernel, gather in pairs.gathers.items():
+        values = jax.vmap(_KERNELS[kernel])(geometry[gather], jnp.asarray(pairs.constants[kernel]))
+        out.append(values.reshape(-1))
+    return jnp.concatenate(out)
+
+
+def _pair_linearization(pairs: _Pairs, geometry: jax.Array, geometry_jac: jax.Array) -> tuple[jax.Array, jax.Array]:
+    """Distances and their Jacobian with respect to the gathered variables.
+
+    Each pair's gradient with respect to the few geometry values it reads is
+    scattered into a dense [rows, geometry] matrix, which one small matrix
+    product chains with d geometry / d variables.
+    """
+    values, sensitivity = [], jnp.zeros((pairs.rows, geometry.shape[0]))
+    row = 0
+    for kernel, gather in pairs.gathers.items():
+        fn = _KERNELS[kernel]
+
+        def with_aux(v, c, fn=fn):
+            value = jnp.atleast_1d(fn(v, c))
+            return value, value
+
+        grad, value = jax.vmap(jax.jacrev(with_aux, has_aux=True))(geometry[gather], jnp.asarray(pairs.constants[kernel]))
+        count, per, width = grad.shape
+        rows = row + np.arange(count * per).reshape(count, per)
+        sensitivity = sensitivity.at[
+            np.broadcast_to(rows[:, :, None], (count, per, width)), np.broadcast_to(gather[:, None, :], (count, per, width))
+        ].add(grad)
+        values.append(value.reshape(-1))
+        row += count * per
+    return jnp.concatenate(values), sensitivity @ geometry_jac
+
+
+# ---------------------------------------------------------------------------
+# The family builder.
 
 
 def _model_key(model: RobotModel) -> tuple:
     return (model.signature(), str(model.urdf_path), model.gripper_capsule)
+
+
+class _FamilySpec:
+    """Sources, pairs and the switch of one collision family; makes its functions."""
+
+    def __init__(self, builder: _Builder, sources: list[_Source], pairs: _Pairs, margin: float, switch_weights: int):
+        self.builder, self.sources, self.pairs = builder, sources, pairs
+        self.margin, self.switch_weights = margin, switch_weights
+        self.geometry_size = sum(s.size for s in sources)
+
+    def source_value(self, source: _Source, local: jax.Array, p: dict) -> tuple[jax.Array, jax.Array]:
+        """The source's configuration (joints or pose) at the sample, and d(it)/d(its 4 node rows)."""
+        lo, hi = source.local
+        dim = (hi - lo) // 4
+        weights = _hermite.basis(p["s"], xp=jnp)[0] * jnp.array([1.0, self.builder.h, 1.0, self.builder.h])
+        return weights @ local[lo:hi].reshape(4, dim), weights
+
+    def source_geometry(self, source: _Source, value: jax.Array | None, p: dict) -> jax.Array:
+        """Flat world geometry of a source for its configuration ``value``."""
+        b = self.builder
+        if source.kind == "robot":
+            robot = b.scene.robots[source.index]
+            cm = b.models[source.index]
+            frames = robot.model.body_frames(value, p[source.param])
+            rot = jnp.stack([r for r, _ in frames])
+            pos = jnp.stack([t for _, t in frames])
+            cb, bb = cm.capsule_body, cm.box_body
+            a = jnp.einsum("kij,kj->ki", rot[cb], cm.capsule_a) + pos[cb]
+            e = jnp.einsum("kij,kj->ki", rot[cb], cm.capsule_b) + pos[cb]
+            box_rot = rot[bb] @ cm.box_rotation
+            box_pos = jnp.einsum("kij,kj->ki", rot[bb], cm.box_center) + pos[bb]
+            return jnp.concatenate([a.reshape(-1), e.reshape(-1), box_rot.reshape(-1), box_pos.reshape(-1)])
+        if source.kind == "object":
+            assert value is not None
+            return jnp.concatenate([rotvec_to_matrix(value[3:]).reshape(-1), value[:3]])
+        return jnp.concatenate([p["obstacle_R"].reshape(-1), p["obstacle_p"].reshape(-1)])
+
+    def geometry(self, local: jax.Array, p: dict) -> jax.Array:
+        parts = []
+        for source in self.sources:
+            value = self.source_value(source, local, p)[0] if source.local[1] > source.local[0] else None
+            parts.append(self.source_geometry(source, value, p))
+        return jnp.concatenate(parts)
+
+    def switch(self, local: jax.Array) -> jax.Array:
+        """1 - omega: 1 when the robot holds the object on none of the segments, 0 when on any."""
+        if not self.switch_weights:
+            return jnp.ones(())
+        w = local[local.shape[0] - self.switch_weights :]
+        # A robot holds an object at w >= 1/2 (as for events): from there on
+        # its hand may touch it. Squared so that the switch is C1 at w = 1/2.
+        return jnp.prod((1.0 - jnp.clip(2.0 * w, 0.0, 1.0)) ** 2)
+
+    def value(self, local: jax.Array, p: dict) -> jax.Array:
+        d = _pair_values(self.pairs, self.geometry(local, p)) - self.margin
+        return jnp.where(self.pairs.switched, self.switch(local) * d, d)
+
+    def linearize(self, local: jax.Array, p: dict) -> tuple[jax.Array, jax.Array]:
+        width = local.shape[0]
+        geometry, blocks = [], []
+        for source in self.sources:
+            lo, hi = source.local
+            if hi > lo:
+                # Geometry Jacobian over the configuration (n or 6 tangents),
+                # then chained through the linear Hermite weights.
+                value, weights = self.source_value(source, local, p)
+
+                def fn(v, source=source):
+                    return self.source_geometry(source, v, p)
+
+                geom, jac = fn(value), jax.jacfwd(fn)(value)
+                local_jac = (jac[:, None, :] * weights[None, :, None]).reshape(source.size, hi - lo)
+                block = jnp.zeros((source.size, width)).at[:, lo:hi].set(local_jac)
+            else:
+                geom = self.source_geometry(source, None, p)
+                block = jnp.zeros((source.size, width))
+            geometry.append(geom)
+            blocks.append(block)
+        d, jac = _pair_linearization(self.pairs, jnp.concatenate(geometry), jnp.concatenate(blocks, axis=0))
+        d = d - self.margin
+        if not self.switch_weights:
+            return d, jac
+        scale, scale_grad = jax.value_and_grad(self.switch)(local)
+        switched = self.pairs.switched
+        value = jnp.where(switched, scale * d, d)
+        jac = jnp.where(switched[:, None], scale * jac + d[:, None] * scale_grad[None, :], jac)
+        return value, jac
 
 
 @register_term("collision")
@@ -124,9 +293,7 @@ def build(ctx: TranscriptionContext) -> list[ResidualFamily]:
     settings = scene.collision
     if not settings.enabled:
         return []
-    samples = np.linspace(0.0, 1.0, settings.samples_per_segment)
-    models = [collision_model(r.model) for r in scene.robots]
-    builder = _Builder(ctx, samples, models)
+    builder = _Builder(ctx)
     families: list[ResidualFamily] = []
     for i in range(len(scene.robots)):
         if settings.self_collision:
@@ -172,17 +339,83 @@ def merge_families(families: list[ResidualFamily]) -> list[ResidualFamily]:
 
 
 class _Builder:
-    def __init__(self, ctx: TranscriptionContext, samples: np.ndarray, models: list[CollisionModel]):
-        self.ctx, self.samples, self.models = ctx, samples, models
+    def __init__(self, ctx: TranscriptionContext):
+        self.ctx = ctx
         self.scene = ctx.scene
         self.h = ctx.segment_duration
+        self.samples = np.linspace(0.0, 1.0, self.scene.collision.samples_per_segment)
+        self.models = [collision_model(r.model) for r in self.scene.robots]
         self.margin = self.scene.collision.margin
         self.object_margin = self.scene.collision.object_margin
         floors = [s for s in self.scene.surfaces if not s.bounded]
         self.floor = float(floors[0].height) if floors else None
 
-    # -- instance layout -------------------------------------------------
-    def _instances(self, parts_of_segment, subject: str, extra_params=None, segments=None):
+    # -- sources ---------------------------------------------------------
+    def _robot_source(self, i: int, local_offset: int, offset: int, param: str = "mount") -> _Source:
+        cm, dof = self.models[i], self.scene.robots[i].model.dof
+        return _Source(
+            "robot", i, param, (local_offset, local_offset + 4 * dof), offset, len(cm.capsule_link), len(cm.box_link)
+        )
+
+    def _object_source(self, j: int, local_offset: int, offset: int) -> _Source:
+        return _Source("object", j, "", (local_offset, local_offset + 24), offset, 0, 1)
+
+    def _obstacle_source(self, offset: int) -> _Source:
+        return _Source("obstacles", -1, "", (0, 0), offset, 0, len(self.scene.obstacles))
+
+    def _obstacle_params(self) -> dict:
+        obstacles = self.scene.obstacles
+        return {
+            "obstacle_R": np.array([o.pose.rotation for o in obstacles]).reshape(-1, 3, 3),
+            "obstacle_p": np.array([o.pose.position for o in obstacles]).reshape(-1, 3),
+        }
+
+    # -- pairs -----------------------------------------------------------
+    def _add_pair(self, out: _PairsBuilder, s1: _Source, p1: Prim, s2: _Source, p2: Prim, switched=False) -> None:
+        c1, c2 = self._primitive_constants(s1, p1), self._primitive_constants(s2, p2)
+        g1 = s1.capsule_index(p1[1]) if p1[0] == "capsule" else s1.box_index(p1[1])
+        g2 = s2.capsule_index(p2[1]) if p2[0] == "capsule" else s2.box_index(p2[1])
+        if p1[0] == "capsule" and p2[0] == "capsule":
+            out.add("cc", np.concatenate([g1, g2]), c1 + c2, switched)
+        elif p1[0] == "capsule":
+            out.add("cb", np.concatenate([g1, g2]), c1 + c2, switched)
+        elif p2[0] == "capsule":
+            out.add("cb", np.concatenate([g2, g1]), c2 + c1, switched)
+        else:
+            out.add("bb", np.concatenate([g1, g2]), c1 + c2, switched)
+
+    def _add_floor(self, out: _PairsBuilder, s: _Source, p: Prim) -> None:
+        c = self._primitive_constants(s, p)
+        if p[0] == "capsule":
+            out.add("cf", s.capsule_index(p[1]), [*c, self.floor])
+        else:
+            out.add("bf", s.box_index(p[1]), [*c, self.floor])
+
+    def _primitive_constants(self, s: _Source, p: Prim) -> list[float]:
+        if s.kind == "robot":
+            cm = self.models[s.index]
+            return [float(cm.capsule_radius[p[1]])] if p[0] == "capsule" else cm.box_half[p[1]].tolist()
+        if s.kind == "object":
+            return (0.5 * self.scene.objects[s.index].size).tolist()
+        return self.scene.obstacles[p[1]].half.tolist()
+
+    # -- families --------------------------------------------------------
+    def _family(
+        self,
+        name: str,
+        sources: list[_Source],
+        pairs: _PairsBuilder,
+        margin: float,
+        parts_of_segment: Callable[[int], list],
+        subject: str,
+        key: tuple,
+        params: dict,
+        segments: list[int] | None = None,
+        switch_weights: int = 0,
+    ) -> list[ResidualFamily]:
+        if not len(pairs):
+            return []
+        spec = _FamilySpec(self, sources, pairs.build(), margin, switch_weights)
         indices, s_values, times = [], [], []
         for k in range(self.scene.segments) if segments is None else segments:
             local = np.concatenate(parts_of_segment(k))
@@ -190,101 +423,59 @@ class _Builder:
                 indices.append(local)
                 s_values.append(s)
                 times.append(self.ctx.segment_times(k, s))
-        params = {"s": np.array(s_values)}
-        if extra_params:
-            params.update({key: np.broadcast_to(v, (len(indices), *np.shape(v))).copy() for key, v in extra_params.items()})
-        return np.array(indices), params, (subject,) * len(indices), np.array(times)
-
-    def _family(self, name, residual, parts_of_segment, subject, key, extra_params=None, segments=None) -> ResidualFamily:
-        indices, params, subjects, times = self._instances(parts_of_segment, subject, extra_params, segments)
-        return ResidualFamily(
-            name=name,
-            kind="inequality",
-            residual=residual,
-            indices=indices,
-            params=params,
-            subjects=subjects,
-            times=times,
-            key=key,
-        )
-
-    def _robot_q(self, local, offset, i, s):
-        dof = self.scene.robots[i].model.dof
-        q, _, _ = spline_point(local[offset : offset + 4 * dof], dof, s, self.h)
-        return q, offset + 4 * dof
-
-    def _object_box(self, local, offset, j, s):
-        pose, _, _ = spline_point(local[offset : offset + 24], 6, s, self.h)
-        rot, pos = object_frame(pose)
-        return box_geometry(rot, pos, 0.5 * self.scene.objects[j].size), offset + 24
-
-    def _obstacles_geometry(self, params) -> dict:
-        return {"a": jnp.zeros((0, 3)), "b": jnp.zeros((0, 3)), "r": jnp.zeros(0), "R": params["obstacle_R"],
-                "p": params["obstacle_p"], "h": params["obstacle_h"]}
-
-    def _obstacle_params(self) -> dict:
-        obstacles = self.scene.obstacles
-        return {
-            "obstacle_R": np.array([o.pose.rotation for o in obstacles]).reshape(-1, 3, 3),
-            "obstacle_p": np.array([o.pose.position for o in obstacles]).reshape(-1, 3),
-            "obstacle_h": np.array([o.half for o in obstacles]).reshape(-1, 3),
-        }
-
-    # -- robot families --------------------------------------------------
-    def self_family(self, i: int) -> list[ResidualFamily]:
-        robot, cm = self.scene.robots[i], self.models[i]
-        pairs = cm.self_pairs
-        if not pairs:
-            return []
-        model, mount, margin = robot.model, robot.mount.matrix(), self.margin
-        layout = self.ctx.layout
-
-        def residual(local, p):
-            q, _ = self._robot_q(local, 0, i, p["s"])
-            g = robot_geometry(model, cm, q, p["mount"])
-            return pair_distances(g, g, pairs) - margin
-
+        count = len(indices)
+        all_params: dict[str, Any] = {"s": np.array(s_values)}
+        all_params.update({k: np.broadcast_to(v, (count, *np.shape(v))).copy() for k, v in params.items()})
         return [
-            self._family(
-                "self_collision", residual, lambda k: [layout.robot_segment(i, k)], robot.name,
-                key=repr(("self", _model_key(model), pairs, margin)), extra_params={"mount": mount},
+            ResidualFamily(
+                name=name,
+                kind="inequality",
+                residual=spec.value,
+                indices=np.array(indices),
+                params=all_params,
+                subjects=(subject,) * count,
+                times=np.array(times),
+                key=repr((key, margin, len(self.scene.obstacles), self.floor, tuple(self.samples))),
+                linearize=spec.linearize,
             )
         ]
 
+    def self_family(self, i: int) -> list[ResidualFamily]:
+        robot, cm = self.scene.robots[i], self.models[i]
+        source = self._robot_source(i, 0, 0)
+        pairs = _PairsBuilder()
+        for p1, p2 in cm.self_pairs:
+            self._add_pair(pairs, source, p1, source, p2)  # type: ignore[arg-type]
+        layout = self.ctx.layout
+        return self._family(
+            "self_collision", [source], pairs, self.margin, lambda k: [layout.robot_segment(i, k)], robot.name,
+            key=("self", _model_key(robot.model), cm.self_pairs), params={"mount": robot.mount.matrix()},
+        )
+
     def environment_family(self, i: int) -> list[ResidualFamily]:
         robot, cm = self.scene.robots[i], self.models[i]
-        model, mount, margin = robot.model, robot.mount.matrix(), self.margin
-        reach = model.body_reach()
-        obstacle_pairs = []
+        reach = robot.model.body_reach()
+        source = self._robot_source(i, 0, 0)
+        obstacles = self._obstacle_source(source.size)
+        pairs = _PairsBuilder()
+        chosen = []
         for o, obstacle in enumerate(self.scene.obstacles):
             local = obstacle.pose.rotation.T @ (robot.mount.position - obstacle.pose.position)
             gap = float(point_box_distance_np(local[None], np.eye(3), np.zeros(3), obstacle.half)[0])
             for prim in cm.primitives:
-                if gap <= cm.bound(prim, reach) + margin:
-                    obstacle_pairs.append((prim, ("box", o)))
+                if gap <= cm.bound(prim, reach) + self.margin:
+                    self._add_pair(pairs, source, prim, obstacles, ("box", o))
+                    chosen.append((prim, o))
         floor_prims = self._floor_primitives(i) if self.floor is not None else ()
-        if not obstacle_pairs and not floor_prims:
-            return []
-        pairs, floor = tuple(obstacle_pairs), self.floor
+        for prim in floor_prims:
+            self._add_floor(pairs, source, prim)
         layout = self.ctx.layout
-
-        def residual(local, p):
-            q, _ = self._robot_q(local, 0, i, p["s"])
-            g = robot_geometry(model, cm, q, p["mount"])
-            rows = []
-            if pairs:
-                rows.append(pair_distances(g, self._obstacles_geometry(p), pairs))
-            if floor_prims:
-                rows.append(floor_distances(g, floor_prims, floor))  # type: ignore[arg-type]
-            return jnp.concatenate(rows) - margin
-
-        params = {"mount": mount, **self._obstacle_params()}
-        return [
-            self._family(
-                "environment_collision", residual, lambda k: [layout.robot_segment(i, k)], robot.name,
-                key=repr(("environment", _model_key(model), len(self.scene.obstacles), pairs, floor_prims, floor, margin)), extra_params=params,
-            )
-        ]
+        return self._family(
+            "environment_collision", [source, obstacles], pairs, self.margin,
+            lambda k: [layout.robot_segment(i, k)], robot.name,
+            key=("environment", _model_key(robot.model), tuple(chosen), floor_prims),
+            params={"mount": robot.mount.matrix(), **self._obstacle_params()},
+        )
 
     def _floor_primitives(self, i: int) -> tuple[Prim, ...]:
         robot, cm = self.scene.robots[i], self.models[i]
@@ -306,122 +497,80 @@ class _Builder:
         cm1, cm2 = self.models[i1], self.models[i2]
         reach1, reach2 = r1.model.body_reach(), r2.model.body_reach()
         gap = float(np.linalg.norm(r1.mount.position - r2.mount.position))
-        margin = self.margin
-        pairs = tuple(
-            (p, q)
-            for p in cm1.primitives
-            for q in cm2.primitives
-            if gap <= cm1.bound(p, reach1) + cm2.bound(q, reach2) + margin
-        )
-        if not pairs:
-            return []
-        m1, m2 = r1.model, r2.model
+        s1 = self._robot_source(i1, 0, 0, "mount")
+        s2 = self._robot_source(i2, 4 * r1.model.dof, s1.size, "mount_other")
+        pairs = _PairsBuilder()
+        chosen = []
+        for p in cm1.primitives:
+            for q in cm2.primitives:
+                if gap <= cm1.bound(p, reach1) + cm2.bound(q, reach2) + self.margin:
+                    self._add_pair(pairs, s1, p, s2, q)
+                    chosen.append((p, q))
         layout = self.ctx.layout
-
-        def residual(local, p):
-            q1, offset = self._robot_q(local, 0, i1, p["s"])
-            q2, _ = self._robot_q(local, offset, i2, p["s"])
-            g1 = robot_geometry(m1, cm1, q1, p["mount1"])
-            g2 = robot_geometry(m2, cm2, q2, p["mount2"])
-            return pair_distances(g1, g2, pairs) - margin
-
-        return [
-            self._family(
-                "robot_collision", residual,
-                lambda k: [layout.robot_segment(i1, k), layout.robot_segment(i2, k)], f"{r1.name}/{r2.name}",
-                key=repr(("robots", _model_key(m1), _model_key(m2), pairs, margin)),
-                extra_params={"mount1": r1.mount.matrix(), "mount2": r2.mount.matrix()},
-            )
-        ]
+        # Pairs of robots with the same models and pair lists (neighbours in
+        # a chain) share one family.
+        return self._family(
+            "robot_collision", [s1, s2], pairs,
+            self.margin, lambda k: [layout.robot_segment(i1, k), layout.robot_segment(i2, k)],
+            f"{r1.name}/{r2.name}", key=("robots", _model_key(r1.model), _model_key(r2.model), tuple(chosen)),
+            params={"mount": r1.mount.matrix(), "mount_other": r2.mount.matrix()},
+        )
 
     def robot_object_families(self, i: int, j: int) -> list[ResidualFamily]:
         robot, cm, obj = self.scene.robots[i], self.models[i], self.scene.objects[j]
-        model, margin = robot.model, self.margin
-        hand_body = model.dof
-        prims = tuple(cm.primitives)
-        pairs = tuple((p, ("box", 0)) for p in prims)
-        switched = np.array([cm.body_of(p) == hand_body for p in prims])
+        hand_body = robot.model.dof
+        source = self._robot_source(i, 0, 0)
+        box = self._object_source(j, 4 * robot.model.dof, source.size)
+        pairs = _PairsBuilder()
+        for prim in cm.primitives:
+            self._add_pair(pairs, source, prim, box, ("box", 0), switched=cm.body_of(prim) == hand_body)
         layout, n_seg = self.ctx.layout, self.scene.segments
-        name = self.ctx.pair_names[i][j]
-
-        def make_residual(weights: int):
-            def residual(local, p):
-                q, offset = self._robot_q(local, 0, i, p["s"])
-                box, offset = self._object_box(local, offset, j, p["s"])
-                g = robot_geometry(model, cm, q, p["mount"])
-                d = pair_distances(g, box, pairs) - margin
-                w = local[offset : offset + weights]
-                omega = 1.0 - jnp.prod(1.0 - w)
-                return jnp.where(switched, (1.0 - omega) * d, d)
-
-            return residual
-
-        # Segments gather their own weight and their neighbours'; the first
-        # and last segments have one neighbour, so they form their own families.
+        # Each segment gathers its weight and its neighbours'; the first and
+        # last segments have one neighbour, so they form their own families.
         groups: dict[int, list[int]] = {}
         for k in range(n_seg):
-            neighbours = [m for m in (k - 1, k, k + 1) if 0 <= m < n_seg]
-            groups.setdefault(len(neighbours), []).append(k)
+            groups.setdefault(len(_neighbours(k, n_seg)), []).append(k)
         families = []
         for count, segments in groups.items():
-
-            def parts(k: int) -> list:
-                neighbours = [m for m in (k - 1, k, k + 1) if 0 <= m < n_seg]
-                return [layout.robot_segment(i, k), layout.object_segment(j, k), layout.weight[i, j, neighbours]]
-
-            families.append(
-                self._family(
-                    "object_collision", make_residual(count), parts, name,
-                    key=repr(("robot_object", _model_key(model), tuple(obj.size), count, margin)),
-                    extra_params={"mount": robot.mount.matrix()},
-                    segments=segments,
-                )
+            families += self._family(
+                "object_collision", [source, box], pairs, self.margin,
+                lambda k: [
+                    layout.robot_segment(i, k), layout.object_segment(j, k), layout.weight[i, j, _neighbours(k, n_seg)]
+                ],
+                self.ctx.pair_names[i][j], key=("robot_object", _model_key(robot.model), tuple(obj.size), count),
+                params={"mount": robot.mount.matrix()}, segments=segments, switch_weights=count,
             )
         return families
 
-    # -- object families -------------------------------------------------
     def object_environment_family(self, j: int) -> list[ResidualFamily]:
         obj = self.scene.objects[j]
-        obstacles = self.scene.obstacles
-        if not obstacles and self.floor is None:
-            return []
-        pairs = tuple((("box", 0), ("box", o)) for o in range(len(obstacles)))
-        floor, margin = self.floor, self.object_margin
+        box = self._object_source(j, 0, 0)
+        obstacles = self._obstacle_source(box.size)
+        pairs = _PairsBuilder()
+        for o in range(len(self.scene.obstacles)):
+            self._add_pair(pairs, box, ("box", 0), obstacles, ("box", o))
+        if self.floor is not None:
+            self._add_floor(pairs, box, ("box", 0))
         layout = self.ctx.layout
-
-        def residual(local, p):
-            box, _ = self._object_box(local, 0, j, p["s"])
-            rows = []
-            if pairs:
-                rows.append(pair_distances(box, self._obstacles_geometry(p), pairs))
-            if floor is not None:
-                rows.append(floor_distances(box, (("box", 0),), floor))
-            return jnp.concatenate(rows) - margin
-
-        return [
-            self._family(
-                "object_environment_collision", residual, lambda k: [layout.object_segment(j, k)], obj.name,
-                key=repr(("object_environment", tuple(obj.size), pairs, floor, margin)),
-                extra_params=self._obstacle_params(),
-            )
-        ]
+        return self._family(
+            "object_environment_collision", [box, obstacles], pairs, self.object_margin,
+            lambda k: [layout.object_segment(j, k)], obj.name,
+            key=("object_environment", tuple(obj.size)), params=self._obstacle_params(),
+        )
 
     def object_pair_family(self, j1: int, j2: int) -> list[ResidualFamily]:
         o1, o2 = self.scene.objects[j1], self.scene.objects[j2]
-        margin = self.object_margin
+        b1 = self._object_source(j1, 0, 0)
+        b2 = self._object_source(j2, 24, b1.size)
+        pairs = _PairsBuilder()
+        self._add_pair(pairs, b1, ("box", 0), b2, ("box", 0))
         layout = self.ctx.layout
-        pair = ((("box", 0), ("box", 0)),)
+        return self._family(
+            "object_object_collision", [b1, b2], pairs, self.object_margin,
+            lambda k: [layout.object_segment(j1, k), layout.object_segment(j2, k)], f"{o1.name}/{o2.name}",
+            key=("objects", tuple(o1.size), tuple(o2.size)), params={},
+        )
 
-        def residual(local, p):
-            b1, offset = self._object_box(local, 0, j1, p["s"])
-            b2, _ = self._object_box(local, offset, j2, p["s"])
-            return pair_distances(b1, b2, pair) - margin
 
-        return [
-            self._family(
-                "object_object_collision", residual,
-                lambda k: [layout.object_segment(j1, k), layout.object_segment(j2, k)], f"{o1.name}/{o2.name}",
-                key=repr(("objects", tuple(o1.size), tuple(o2.size), margin)),
-            )
-        ]
-
+def _neighbours(k: int, segments: int) -> list[int]:
+    return [m for m in (k - 1, k, k + 1) if 0 <= m < segments]
