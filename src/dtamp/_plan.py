@@ -216,6 +216,7 @@ class Result:
         scene, layout = self.scene, self.problem.layout
         times = self.sample_times()
         robots = []
+        node_times = np.linspace(0.0, scene.horizon, scene.nodes).tolist()
         for i, robot in enumerate(scene.robots):
             q, _, _ = self.joint_trajectory(i, times)
             ee = self.ee_trajectory(i, q)
@@ -233,6 +234,10 @@ class Result:
                         "upper": _finite_or_none(robot.model.upper),
                     },
                     "mount": matrix_to_pose_np(robot.mount.matrix()).tolist(),
+                    # The cubic Hermite spline itself (exact resampling, docs/result-format.md).
+                    "node_times": node_times,
+                    "node_q": self.x[layout.joint[i]].tolist(),
+                    "node_qd": self.x[layout.joint_rate[i]].tolist(),
                 }
             )
         objects = [

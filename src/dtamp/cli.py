@@ -80,7 +80,9 @@ def _load(path: str):
         return None, str(exc)
 
 
-def _run_solve(scene, out: Path | None, quiet: bool, time_limit: float | None, force: bool) -> int:
+def _run_solve(
+    scene, out: Path | None, quiet: bool, time_limit: float | None, force: bool, view_port: int | None = None
+) -> int:
     from dtamp._api import solve
     from dtamp._transcription import build_problem
 
@@ -112,11 +114,18 @@ def _run_solve(scene, out: Path | None, quiet: bool, time_limit: float | None, f
     # second even while XLA compiles (a C++ call Python cannot interrupt).
     state: dict = {}
 
+    live: _LiveView | None = None
+
     def work() -> None:
+        nonlocal live
         try:
             state["problem"] = build_problem(scene)
+            progress = _Progress(quiet)
+            if view_port is not None:
+                live = _LiveView(scene, state["problem"], view_port)
+                progress = live.wrap(progress)
             print(f"variables: {state['problem'].size}; compiling (cached after the first run)", file=sys.stderr)
-            state["result"] = solve(scene, problem=state["problem"], progress=_Progress(quiet), should_stop=should_stop)
+            state["result"] = solve(scene, problem=state["problem"], progress=progress, should_stop=should_stop)
         except BaseException as exc:  # noqa: BLE001 - re-raised in the main thread
             state["error"] = exc
 
@@ -133,6 +142,8 @@ def _run_solve(scene, out: Path | None, quiet: bool, time_limit: float | None, f
     finally:
         signal.signal(signal.SIGINT, previous)
     if "error" in state:
+        if live is not None:
+            live.close()
         raise state["error"]
     result = state["result"]
     print(result.summary(), file=sys.stderr)
@@ -153,9 +164,138 @@ def _run_solve(scene, out: Path | None, quiet: bool, time_limit: float | None, f
     if target is not None:
         path = result.save(target)
         print(f"wrote {path}", file=sys.stderr)
+    code = EXIT_OK if result.converged else EXIT_INFEASIBLE
     if result.report.status == "interrupted":
-        return EXIT_INTERRUPTED
-    return EXIT_OK if result.converged else EXIT_INFEASIBLE
+        code = EXIT_INTERRUPTED
+    if live is not None:
+        live.finish(result)
+    return code
+
+
+class _LiveView:
+    """``solve --view``: the viewer showing the solver's iterate while it optimises.
+
+    The iterate is taken from ``problem.linearize`` (called once per accepted
+    iteration), turned into a result.json document by ``Result.to_dict`` and
+    shown, at most :data:`LIVE_RATE` times a second, by a thread of its own so
+    the solve does not wait for the viewer.
+    """
+
+    LIVE_RATE = 4.0
+
+    def __init__(self, scene, problem, port: int):
+        import tempfile
+
+        from dtamp._plan import EE_LINK, Result
+        from dtamp._transcription import initial_guess
+
+        self.scene, self.problem, self.Result = scene, problem, Result
+        self.folder = Path(tempfile.mkdtemp(prefix="dtamp-view-"))
+        self.urdf_paths = {}
+        for robot in scene.robots:
+            relative = f"robots/{robot.name}.urdf"
+            robot.model.write_urdf(self.folder / relative, robot.mount.matrix(), EE_LINK)
+            self.urdf_paths[robot.name] = relative
+        self.lock = threading.Lock()
+        self.latest = initial_guess(problem)
+        self.history: list = []
+        self.shown = -1
+        self.updates = 0
+        self.update_s = 0.0
+        self.stop = threading.Event()
+        original = problem.linearize
+
+        def linearize(x, mu):  # the accepted iterate, on every iteration
+            with self.lock:
+                self.latest = x
+            return original(x, mu)
+
+        problem.linearize = linearize
+        from dtamp.view import Viewer
+
+        self.viewer = Viewer(self._plan(self.latest, None), port=port, playing=True, title="solving: initial guess")
+        print(f"viewer: {self.viewer.url} (the iterate, updated while solving)", file=sys.stderr, flush=True)
+        self.thread = threading.Thread(target=self._loop, name="dtamp-live-view", daemon=True)
+        self.thread.start()
+
+    def _plan(self, x, report):
+        from dtamp._solver import SolveReport
+        from dtamp.resultfile import plan_from_dict
+
+        if report is None:
+            report = SolveReport(
+                variables=self.problem.size,
+                residual_rows=self.problem.rows,
+                iterations=len(self.history),
+                converged=False,
+                status="running",
+                compile_s=0.0,
+                solve_s=0.0,
+                objective=float("nan"),
+                cost=float("nan"),
+                max_violation={},
+                penalty=(self.scene.penalty.equality, self.scene.penalty.inequality),
+                history=list(self.history),
+                backend="",
+            )
+        document = self.Result(self.scene, self.problem, x, report).to_dict(self.urdf_paths, violations=False)
+        return plan_from_dict(document, self.folder)
+
+    def wrap(self, progress):
+        def record(it) -> None:
+            with self.lock:
+                self.history.append(it)
+            progress(it)
+
+        return record
+
+    def _loop(self) -> None:
+        while not self.stop.wait(1.0 / self.LIVE_RATE):
+            with self.lock:
+                count, x, last = len(self.history), self.latest, (self.history[-1] if self.history else None)
+            if count == self.shown or last is None:
+                continue
+            start = time.perf_counter()
+            status = (
+                f"solving: iteration {last.iteration}, objective {last.objective:.4g}, "
+                f"max violation {last.max_violation:.2e}"
+            )
+            self.viewer.update_plan(self._plan(x, None), status)
+            self.update_s += time.perf_counter() - start
+            self.shown, self.updates = count, self.updates + 1
+
+    def close(self) -> None:
+        self.stop.set()
+        self.thread.join(timeout=2.0)
+        self.viewer.close()
+
+    def finish(self, result) -> None:
+        """Show the final plan and keep serving until Ctrl-C."""
+        self.stop.set()
+        self.thread.join(timeout=2.0)
+        state = "converged" if result.converged else f"not converged ({result.report.status})"
+        self.viewer.update_plan(self._plan(result.x, result.report), f"final: {state}")
+        mean = self.update_s / max(self.updates, 1)
+        print(
+            f"viewer: {self.updates} updates while solving ({mean * 1000:.0f} ms each); "
+            f"showing the final plan at {self.viewer.url} (Ctrl-C to quit)",
+            file=sys.stderr,
+            flush=True,
+        )
+        _serve_until_interrupted()
+        self.viewer.close()
+
+
+def _serve_until_interrupted() -> None:
+    """Block until Ctrl-C (SIGINT) or SIGTERM."""
+    done = threading.Event()
+    previous = {sig: signal.signal(sig, lambda *_: done.set()) for sig in (signal.SIGINT, signal.SIGTERM)}
+    try:
+        while not done.wait(0.2):
+            pass
+    finally:
+        for sig, handler in previous.items():
+            signal.signal(sig, handler)
 
 
 def _interrupted_before_iterating(scene, problem, target: Path | None) -> int:
@@ -193,7 +333,14 @@ def cmd_solve(args: argparse.Namespace) -> int:
     scene, error = _load(args.scene)
     if error:
         return _error(error)
-    return _run_solve(scene, Path(args.out) if args.out else None, args.quiet, args.time_limit, args.force)
+    return _run_solve(
+        scene,
+        Path(args.out) if args.out else None,
+        args.quiet,
+        args.time_limit,
+        args.force,
+        view_port=args.port if args.view else None,
+    )
 
 
 def cmd_demo(args: argparse.Namespace) -> int:
@@ -229,6 +376,94 @@ def cmd_check(args: argparse.Namespace) -> int:
     return EXIT_OK if report.ok else EXIT_INFEASIBLE
 
 
+def _plan_or_error(folder: str):
+    from dtamp.resultfile import ResultFileError, load_plan
+
+    try:
+        return load_plan(folder), None
+    except ResultFileError as exc:
+        return None, str(exc)
+
+
+def cmd_view(args: argparse.Namespace) -> int:
+    from dtamp.resultfile import ResultFileError
+    from dtamp.view import Viewer
+
+    plan, error = _plan_or_error(args.dir)
+    if error or plan is None:
+        return _error(error or "no plan")
+    try:
+        viewer = Viewer(plan, host=args.host, port=args.port, start_time=args.time, playing=args.play)
+    except ResultFileError as exc:
+        return _error(str(exc))
+    except OSError as exc:
+        return _error(f"cannot serve on {args.host}:{args.port}: {exc}")
+    print(f"dtamp view: {Path(args.dir) / 'result.json'} at {viewer.url} (Ctrl-C to stop)", flush=True)
+    if args.open:
+        import webbrowser
+
+        webbrowser.open(viewer.url)
+    _serve_until_interrupted()
+    viewer.close()
+    return EXIT_OK
+
+
+def cmd_export_html(args: argparse.Namespace) -> int:
+    from dtamp.resultfile import ResultFileError
+    from dtamp.view import export_html
+
+    plan, error = _plan_or_error(args.dir)
+    if error or plan is None:
+        return _error(error or "no plan")
+    if not args.fps > 0:
+        return _error(f"--fps must be positive, got {args.fps}")
+    try:
+        path = export_html(plan, Path(args.out) if args.out else Path(args.dir) / "replay.html", fps=args.fps)
+    except ResultFileError as exc:
+        return _error(str(exc))
+    print(f"wrote {path}")
+    return EXIT_OK
+
+
+def cmd_plot(args: argparse.Namespace) -> int:
+    from dtamp.plots import plot_all
+    from dtamp.resultfile import ResultFileError
+
+    plan, error = _plan_or_error(args.dir)
+    if error or plan is None:
+        return _error(error or "no plan")
+    try:
+        paths = plot_all(plan, Path(args.out) if args.out else Path(args.dir) / "plots")
+    except ResultFileError as exc:
+        return _error(str(exc))
+    for path in paths:
+        print(f"wrote {path}")
+    return EXIT_OK
+
+
+def cmd_export(args: argparse.Namespace) -> int:
+    from dtamp.export import export_trajectories
+
+    plan, error = _plan_or_error(args.dir)
+    if error or plan is None:
+        return _error(error or "no plan")
+    if not (args.rate > 0 and args.rate < 1e6):
+        return _error(f"--rate must be a positive number of samples per second, got {args.rate}")
+    if not plan.converged:
+        print(f"dtamp: warning: {Path(args.dir) / 'result.json'} is not a converged plan", file=sys.stderr)
+    if any(not r.exact for r in plan.robots):
+        print(
+            "dtamp: warning: result.json has no spline nodes (older file); interpolating the samples",
+            file=sys.stderr,
+        )
+    paths = export_trajectories(
+        plan, Path(args.out) if args.out else Path(args.dir) / "trajectories", args.rate, args.format
+    )
+    for path in paths:
+        print(f"wrote {path}")
+    return EXIT_OK
+
+
 def build_parser() -> argparse.ArgumentParser:
     """The argument parser (exposed for documentation and tests)."""
     parser = argparse.ArgumentParser(
@@ -242,6 +477,10 @@ def build_parser() -> argparse.ArgumentParser:
     solve.add_argument("--force", action="store_true", help="overwrite a non-empty output folder")
     solve.add_argument("--time-limit", type=float, metavar="S", help="stop after S seconds, keeping the best iterate")
     solve.add_argument("--quiet", "-q", action="store_true", help="no per-iteration progress")
+    solve.add_argument(
+        "--view", action="store_true", help="show the iterate in the browser viewer while solving (a few updates/s)"
+    )
+    solve.add_argument("--port", type=int, default=8080, help="viewer port for --view (default 8080, or the next free)")
     solve.set_defaults(func=cmd_solve)
 
     demo = sub.add_parser("demo", help="solve the embedded two-UR5 handover scene and print the plan")
@@ -257,6 +496,33 @@ def build_parser() -> argparse.ArgumentParser:
     check = sub.add_parser("check", help="independently check the physics of DIR/result.json")
     check.add_argument("dir", help="folder holding result.json")
     check.set_defaults(func=cmd_check)
+
+    view = sub.add_parser("view", help="serve the plan of DIR/result.json in the browser (3D, timeline, weights)")
+    view.add_argument("dir", help="folder holding result.json")
+    view.add_argument("--port", type=int, default=8080, help="port (default 8080, or the next free one)")
+    view.add_argument("--host", default="127.0.0.1", help="address to serve on (default 127.0.0.1)")
+    view.add_argument("--time", type=float, default=0.0, metavar="S", help="start with the time cursor at S seconds")
+    view.add_argument("--play", action="store_true", help="start playing at once")
+    view.add_argument("--open", action="store_true", help="also open the page in the default web browser")
+    view.set_defaults(func=cmd_view)
+
+    html = sub.add_parser("export-html", help="write a self-contained HTML replay of DIR/result.json")
+    html.add_argument("dir", help="folder holding result.json")
+    html.add_argument("--out", "-o", help="output .html file or folder (default DIR/replay.html)")
+    html.add_argument("--fps", type=float, default=30.0, help="recorded frames per second of plan time (default 30)")
+    html.set_defaults(func=cmd_export_html)
+
+    plot = sub.add_parser("plot", help="write PNG plots of DIR/result.json (weights, objective, filmstrip)")
+    plot.add_argument("dir", help="folder holding result.json")
+    plot.add_argument("--out", "-o", help="output folder (default DIR/plots)")
+    plot.set_defaults(func=cmd_plot)
+
+    export = sub.add_parser("export", help="write per-robot joint trajectories and gripper commands for controllers")
+    export.add_argument("dir", help="folder holding result.json")
+    export.add_argument("--rate", type=float, default=100.0, metavar="HZ", help="samples per second (default 100)")
+    export.add_argument("--format", choices=("csv", "json"), default="csv", help="csv, or json (ROS JointTrajectory)")
+    export.add_argument("--out", "-o", help="output folder (default DIR/trajectories)")
+    export.set_defaults(func=cmd_export)
     return parser
 
 
