@@ -126,7 +126,7 @@ class Viewer:
         self._weight_plots = {}
         with self._weights_folder:
             for obj in plan.objects:
-                series = [{"label": "t (s)"}]
+                series: list[dict[str, Any]] = [{"label": "t (s)"}]
                 series += [
                     {"label": f"{r.name}/{obj.name}", "stroke": _hex(robot_color(i)), "width": 2}
                     for i, r in enumerate(plan.robots)

@@ -167,7 +167,7 @@ def scene_bounds(plan: PlanFile) -> tuple[np.ndarray, np.ndarray]:
     points = [r.mount[:3] for r in plan.robots]
     points += [o.start[:3] for o in plan.objects] + [o.goal[:3] for o in plan.objects]
     points += [p for r in plan.robots for p in r.ee_pose[:, :3]]
-    points += [o.pose[3:] for o in plan.obstacles]
+    points += [o.pose[:3] for o in plan.obstacles]
     pts = np.asarray(points) if points else np.zeros((1, 3))
     return pts.min(axis=0), pts.max(axis=0)
 
@@ -266,7 +266,8 @@ class PlanScene:
                 f"/goals/{obj.name}",
                 points=box_edges(obj.size),
                 colors=color,
-                line_width=2.5,
+                thickness=2.5,
+                thickness_units="screen",
                 wxyz=tuple(matrix_to_quat(goal[:3, :3])),
                 position=tuple(goal[:3, 3]),
             )
