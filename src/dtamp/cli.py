@@ -218,7 +218,9 @@ class _LiveView:
         self.thread = threading.Thread(target=self._loop, name="dtamp-live-view", daemon=True)
         self.thread.start()
 
-    def _plan(self, x, report):
+    def _plan(self, x, report, fast: bool = False):
+        import numpy as np
+
         from dtamp._solver import SolveReport
         from dtamp.resultfile import plan_from_dict
 
@@ -238,8 +240,12 @@ class _LiveView:
                 history=list(self.history),
                 backend="",
             )
-        document = self.Result(self.scene, self.problem, x, report).to_dict(self.urdf_paths, violations=False)
-        return plan_from_dict(document, self.folder)
+        result = self.Result(self.scene, self.problem, x, report)
+        if fast:
+            # The viewer places links from the URDFs itself; skipping the solver's
+            # NumPy forward kinematics for ee_pose makes an update ~10x cheaper.
+            result.ee_trajectory = lambda robot, q: np.tile(np.eye(4), (len(q), 1, 1))  # type: ignore[method-assign]
+        return plan_from_dict(result.to_dict(self.urdf_paths, violations=False), self.folder)
 
     def wrap(self, progress):
         def record(it) -> None:
@@ -260,7 +266,7 @@ class _LiveView:
                 f"solving: iteration {last.iteration}, objective {last.objective:.4g}, "
                 f"max violation {last.max_violation:.2e}"
             )
-            self.viewer.update_plan(self._plan(x, None), status)
+            self.viewer.update_plan(self._plan(x, None, fast=True), status)
             self.update_s += time.perf_counter() - start
             self.shown, self.updates = count, self.updates + 1
 
