@@ -323,3 +323,14 @@ def test_solve_view_shows_the_iterate_while_solving(tmp_path):
             code = proc.wait()
     assert code == 0, "".join(lines)
     assert "handover" in (proc.stdout.read() if proc.stdout else "")
+
+
+def test_help_of_the_new_commands(capsys):
+    for argv in (["view", "--help"], ["export-html", "--help"], ["plot", "--help"], ["export", "--help"]):
+        with pytest.raises(SystemExit) as info:
+            main(argv)
+        assert info.value.code == 0
+        assert "usage: dtamp" in capsys.readouterr().out
+    with pytest.raises(SystemExit) as info:
+        main(["view", "somewhere", "--port", "99999"])
+    assert info.value.code == 2 and "port must be in 1..65535" in capsys.readouterr().err

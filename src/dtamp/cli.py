@@ -470,6 +470,17 @@ def cmd_export(args: argparse.Namespace) -> int:
     return EXIT_OK
 
 
+def _port(text: str) -> int:
+    """A TCP port number for argparse."""
+    try:
+        port = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"not a port number: {text!r}") from None
+    if not 1 <= port <= 65535:
+        raise argparse.ArgumentTypeError(f"port must be in 1..65535, got {port}")
+    return port
+
+
 def build_parser() -> argparse.ArgumentParser:
     """The argument parser (exposed for documentation and tests)."""
     parser = argparse.ArgumentParser(
@@ -486,7 +497,9 @@ def build_parser() -> argparse.ArgumentParser:
     solve.add_argument(
         "--view", action="store_true", help="show the iterate in the browser viewer while solving (a few updates/s)"
     )
-    solve.add_argument("--port", type=int, default=8080, help="viewer port for --view (default 8080, or the next free)")
+    solve.add_argument(
+        "--port", type=_port, default=8080, help="viewer port for --view (default 8080, or the next free)"
+    )
     solve.set_defaults(func=cmd_solve)
 
     demo = sub.add_parser("demo", help="solve the embedded two-UR5 handover scene and print the plan")
@@ -505,7 +518,7 @@ def build_parser() -> argparse.ArgumentParser:
 
     view = sub.add_parser("view", help="serve the plan of DIR/result.json in the browser (3D, timeline, weights)")
     view.add_argument("dir", help="folder holding result.json")
-    view.add_argument("--port", type=int, default=8080, help="port (default 8080, or the next free one)")
+    view.add_argument("--port", type=_port, default=8080, help="port (default 8080, or the next free one)")
     view.add_argument("--host", default="127.0.0.1", help="address to serve on (default 127.0.0.1)")
     view.add_argument("--time", type=float, default=0.0, metavar="S", help="start with the time cursor at S seconds")
     view.add_argument("--play", action="store_true", help="start playing at once")
