@@ -282,21 +282,20 @@ class _LiveView:
         state = "converged" if result.converged else f"not converged ({result.report.status})"
         self.viewer.update_plan(self._plan(result.x, result.report), f"final: {state}")
         mean = self.update_s / max(self.updates, 1)
-        print(
+        _serve_until_interrupted(
             f"viewer: {self.updates} updates while solving ({mean * 1000:.0f} ms each); "
             f"showing the final plan at {self.viewer.url} (Ctrl-C to quit)",
-            file=sys.stderr,
-            flush=True,
+            sys.stderr,
         )
-        _serve_until_interrupted()
         self.viewer.close()
 
 
-def _serve_until_interrupted() -> None:
-    """Block until Ctrl-C (SIGINT) or SIGTERM."""
+def _serve_until_interrupted(message: str, stream=None) -> None:
+    """Print ``message`` (once Ctrl-C is handled), then block until Ctrl-C (SIGINT) or SIGTERM."""
     done = threading.Event()
     previous = {sig: signal.signal(sig, lambda *_: done.set()) for sig in (signal.SIGINT, signal.SIGTERM)}
     try:
+        print(message, file=stream or sys.stdout, flush=True)
         while not done.wait(0.2):
             pass
     finally:
@@ -404,12 +403,11 @@ def cmd_view(args: argparse.Namespace) -> int:
         return _error(str(exc))
     except OSError as exc:
         return _error(f"cannot serve on {args.host}:{args.port}: {exc}")
-    print(f"dtamp view: {Path(args.dir) / 'result.json'} at {viewer.url} (Ctrl-C to stop)", flush=True)
     if args.open:
         import webbrowser
 
         webbrowser.open(viewer.url)
-    _serve_until_interrupted()
+    _serve_until_interrupted(f"dtamp view: {Path(args.dir) / 'result.json'} at {viewer.url} (Ctrl-C to stop)")
     viewer.close()
     return EXIT_OK
 
@@ -548,7 +546,11 @@ def build_parser() -> argparse.ArgumentParser:
 def main(argv: list[str] | None = None) -> int:
     """Entry point of the ``dtamp`` command."""
     args = build_parser().parse_args(argv)
-    return int(args.func(args))
+    try:
+        return int(args.func(args))
+    except KeyboardInterrupt:  # Ctrl-C outside the commands' own handling (e.g. while starting up)
+        print("dtamp: interrupted", file=sys.stderr)
+        return EXIT_INTERRUPTED
 
 
 if __name__ == "__main__":  # pragma: no cover

@@ -80,7 +80,7 @@ class Viewer:
     ):
         self.server = new_server(host, port)
         self.server.gui.configure_theme(control_width="medium", show_share_button=False, show_logo=False)
-        set_initial_camera(self.server, plan)
+        set_initial_camera(self.server, plan, shift=0.15)  # the scene left of the control panel
         self.plan = plan
         self.scene = PlanScene(self.server, plan)
         self.playing = playing

@@ -172,18 +172,23 @@ def scene_bounds(plan: PlanFile) -> tuple[np.ndarray, np.ndarray]:
     return pts.min(axis=0), pts.max(axis=0)
 
 
-def default_camera(plan: PlanFile) -> tuple[np.ndarray, np.ndarray]:
-    """Camera position and look-at point that frame the whole scene from the front (-y), above."""
+def default_camera(plan: PlanFile, shift: float = 0.0) -> tuple[np.ndarray, np.ndarray]:
+    """Camera position and look-at point that frame the whole scene from the front (-y), above.
+
+    ``shift`` moves the camera right by that fraction of the scene's width, so
+    the scene sits left of a control panel on the right.
+    """
     lo, hi = scene_bounds(plan)
     center = 0.5 * (lo + hi)
     center[2] = max(0.3, center[2])
     span = float(max(hi[0] - lo[0], hi[1] - lo[1], 1.0))
+    center[0] += shift * span
     return center + np.array([0.0, -0.9 * span - 0.5, 0.55 * span + 0.5]), center
 
 
-def set_initial_camera(server: Any, plan: PlanFile) -> None:
+def set_initial_camera(server: Any, plan: PlanFile, shift: float = 0.0) -> None:
     """Initial camera of every client: :func:`default_camera`, z up, :data:`CAMERA_FOV`."""
-    position, look_at = default_camera(plan)
+    position, look_at = default_camera(plan, shift)
     server.initial_camera.position = tuple(float(v) for v in position)
     server.initial_camera.look_at = tuple(float(v) for v in look_at)
     server.initial_camera.up = (0.0, 0.0, 1.0)
