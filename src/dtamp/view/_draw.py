@@ -52,6 +52,8 @@ CAPSULE_COLOR = (255, 40, 40)
 #: Finger gap (m) when the gripper holds nothing it knows of, and how much wider it opens.
 DEFAULT_GRIP = 0.06
 OPEN_EXTRA = 0.05
+#: Strength of the image-based ambient light (viser's default is 1).
+ENVIRONMENT_INTENSITY = 0.35
 #: Vertical field of view of the initial camera (rad).
 CAMERA_FOV = math.radians(50.0)
 
@@ -227,8 +229,7 @@ class PlanScene:
         scene = self.server.scene
         plan = self.plan
         scene.set_up_direction("+z")
-        # Less ambient image light than viser's default keeps the colours saturated.
-        scene.configure_environment_map(environment_intensity=0.35)
+        self.configure_lighting()
         lo, hi = scene_bounds(plan)
         center = 0.5 * (lo + hi)
         size = float(max(hi[0] - lo[0], hi[1] - lo[1]) + 1.2)
@@ -326,6 +327,10 @@ class PlanScene:
                 rot = pose_to_matrix(g["object_in_ee"])[:3, :3]
                 grip[obj.name] = float(np.abs(rot[1]) @ obj.size)
         return _RobotNodes(kin, frames, fingers, capsules, grip)
+
+    def configure_lighting(self) -> None:
+        """Less ambient image light than viser's default, which keeps the colours saturated."""
+        self.server.scene.configure_environment_map(environment_intensity=ENVIRONMENT_INTENSITY)
 
     # ----------------------------------------------------------------- updating
 
