@@ -334,3 +334,20 @@ def test_help_of_the_new_commands(capsys):
     with pytest.raises(SystemExit) as info:
         main(["view", "somewhere", "--port", "99999"])
     assert info.value.code == 2 and "port must be in 1..65535" in capsys.readouterr().err
+
+
+def test_unreadable_meshes_and_missing_urdf_are_reported(solved, tmp_path, capsys):
+    _, folder = solved("chain_2")
+    plan_dir = tmp_path / "plan"
+    shutil.copytree(folder, plan_dir)
+    urdf = plan_dir / "robots" / "ur5_2.urdf"
+    urdf.write_text(re.sub(r'filename="[^"]*forearm\.dae"', 'filename="/nonexistent/forearm.dae"', urdf.read_text()))
+    assert main(["export-html", str(plan_dir), "--out", str(tmp_path / "r.html"), "--fps", "2"]) == 0
+    err = capsys.readouterr().err
+    assert "1 mesh files of the URDFs cannot be read (first: /nonexistent/forearm.dae)" in err
+    data = json.loads((plan_dir / "result.json").read_text())
+    data["robots"][0]["urdf"] = None
+    (plan_dir / "result.json").write_text(json.dumps(data))
+    assert main(["export-html", str(plan_dir), "--out", str(tmp_path / "r.html")]) == 2
+    err = capsys.readouterr().err
+    assert "field robots[0].urdf: null" in err and "Traceback" not in err

@@ -390,6 +390,15 @@ def _plan_or_error(folder: str):
         return None, str(exc)
 
 
+def _warn_missing_meshes(missing: list[str]) -> None:
+    if missing:
+        print(
+            f"dtamp: warning: {len(missing)} mesh files of the URDFs cannot be read (first: {missing[0]}); "
+            "those links are not drawn",
+            file=sys.stderr,
+        )
+
+
 def cmd_view(args: argparse.Namespace) -> int:
     from dtamp.resultfile import ResultFileError
     from dtamp.view import Viewer
@@ -403,6 +412,7 @@ def cmd_view(args: argparse.Namespace) -> int:
         return _error(str(exc))
     except OSError as exc:
         return _error(f"cannot serve on {args.host}:{args.port}: {exc}")
+    _warn_missing_meshes(viewer.scene.missing_meshes)
     if args.open:
         import webbrowser
 
@@ -421,10 +431,14 @@ def cmd_export_html(args: argparse.Namespace) -> int:
         return _error(error or "no plan")
     if not args.fps > 0:
         return _error(f"--fps must be positive, got {args.fps}")
+    missing: list[str] = []
     try:
-        path = export_html(plan, Path(args.out) if args.out else Path(args.dir) / "replay.html", fps=args.fps)
+        path = export_html(
+            plan, Path(args.out) if args.out else Path(args.dir) / "replay.html", fps=args.fps, missing=missing
+        )
     except ResultFileError as exc:
         return _error(str(exc))
+    _warn_missing_meshes(missing)
     print(f"wrote {path}")
     return EXIT_OK
 

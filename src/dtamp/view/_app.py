@@ -176,7 +176,7 @@ class Viewer:
     @staticmethod
     def _objective_data(history: list[dict[str, Any]]) -> tuple[np.ndarray, ...]:
         if not history:
-            return (np.array([0.0, 1.0]), np.array([np.nan, np.nan]), np.array([np.nan, np.nan]))
+            return (np.zeros(0), np.zeros(0), np.zeros(0))
         it = np.array([h["iteration"] for h in history], dtype=float)
         obj = np.array([max(float(h["objective"]), 1e-12) for h in history])
         viol = np.array([max(float(h["max_violation"]), 1e-12) for h in history])

@@ -17,7 +17,7 @@ from typing import Any
 
 import numpy as np
 
-from dtamp.resultfile import Kinematics, PlanFile, matrix_to_quat, pose_to_matrix
+from dtamp.resultfile import Kinematics, PlanFile, ResultFileError, matrix_to_quat, pose_to_matrix
 
 __all__ = [
     "CAMERA_FOV",
@@ -101,8 +101,12 @@ def _load_mesh(filename: str) -> tuple[np.ndarray, np.ndarray] | None:
     return np.asarray(mesh.vertices, dtype=float), np.asarray(mesh.faces, dtype=np.int64)
 
 
-def link_visuals(kin: Kinematics) -> dict[str, list[tuple[np.ndarray, np.ndarray]]]:
-    """Link name -> visual meshes (vertices in the link frame, faces) of a parsed URDF."""
+def link_visuals(kin: Kinematics, missing: list[str] | None = None) -> dict[str, list[tuple[np.ndarray, np.ndarray]]]:
+    """Link name -> visual meshes (vertices in the link frame, faces) of a parsed URDF.
+
+    Mesh files that cannot be read are skipped and, if ``missing`` is given,
+    appended to it.
+    """
     import trimesh
 
     out: dict[str, list[tuple[np.ndarray, np.ndarray]]] = {}
@@ -114,6 +118,8 @@ def link_visuals(kin: Kinematics) -> dict[str, list[tuple[np.ndarray, np.ndarray
                 continue
             if geometry.mesh is not None and geometry.mesh.filename:
                 loaded = _load_mesh(str(geometry.mesh.filename))
+                if loaded is None and missing is not None:
+                    missing.append(str(geometry.mesh.filename))
                 if loaded is not None:
                     scale = 1.0 if geometry.mesh.scale is None else np.asarray(geometry.mesh.scale, dtype=float)
                     mesh = (loaded[0] * scale, loaded[1])
@@ -219,6 +225,8 @@ class PlanScene:
         self.plan = plan
         self.time = 0.0
         self.show_collision = False
+        #: Mesh files of the URDFs that could not be read (those links are not drawn).
+        self.missing_meshes: list[str] = []
         self._robots: list[_RobotNodes] = []
         self._objects: list[Any] = []
         self._build()
@@ -286,12 +294,12 @@ class PlanScene:
     def _build_robot(self, index: int, robot: Any) -> _RobotNodes:
         scene = self.server.scene
         if robot.urdf is None:
-            raise ValueError(f"robot {robot.name} has no URDF in result.json")
+            raise ResultFileError(f"{self.plan.folder / 'result.json'}: field robots[{index}].urdf: null (no URDF)")
         kin = Kinematics(Path(robot.urdf), robot.joint_names)
         color = robot_color(index)
         base = f"/robots/{robot.name}"
         frames = {link: scene.add_frame(f"{base}/{link}", show_axes=False) for link in kin.links}
-        for link, meshes in link_visuals(kin).items():
+        for link, meshes in link_visuals(kin, self.missing_meshes).items():
             for v, (vertices, faces) in enumerate(meshes):
                 scene.add_mesh_simple(f"{base}/{link}/visual_{v}", vertices, faces, color=color)
         # A simple parallel gripper at the end effector (z: approach, fingers close along y).

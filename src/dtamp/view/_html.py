@@ -121,13 +121,14 @@ def _overlay(plan: PlanFile) -> str:
     return _OVERLAY.replace("__PLAN__", json.dumps(data).replace("</", "<\\/"))
 
 
-def export_html(plan: PlanFile, out: str | Path, fps: float = 30.0) -> Path:
+def export_html(plan: PlanFile, out: str | Path, fps: float = 30.0, missing: list[str] | None = None) -> Path:
     """Write the replay of ``plan`` to ``out`` (an ``.html`` file, or a folder for ``index.html``).
 
     Args:
         plan: The plan (from :func:`dtamp.resultfile.load_plan`).
         out: Output file, or folder (then ``out/index.html``).
         fps: Recorded frames per second of plan time.
+        missing: If given, mesh files that could not be read are appended to it.
 
     Returns:
         The path of the HTML file.
@@ -139,6 +140,8 @@ def export_html(plan: PlanFile, out: str | Path, fps: float = 30.0) -> Path:
     try:
         set_initial_camera(server, plan)
         scene = PlanScene(server, plan)
+        if missing is not None:
+            missing.extend(scene.missing_meshes)
         scene.set_time(0.0)
         serializer = server.get_scene_serializer()
         frames = max(2, int(np.ceil(plan.horizon * fps)) + 1)
