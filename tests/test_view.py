@@ -266,7 +266,13 @@ def test_viewer_controls_events_and_collision_toggle(solved, tmp_path):
     finally:
         viewer.close()
     # Without a collision model the toggle is disabled.
-    viewer = Viewer(load_plan(folder), port=_free_port())
+    bare = tmp_path / "bare"
+    shutil.copytree(folder, bare)
+    data = json.loads((bare / "result.json").read_text())
+    for robot in data["robots"]:
+        robot.pop("collision", None)
+    (bare / "result.json").write_text(json.dumps(data))
+    viewer = Viewer(load_plan(bare), port=_free_port())
     try:
         assert viewer._collision.disabled and not viewer.scene.has_collision_model
     finally:

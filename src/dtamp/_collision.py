@@ -10,12 +10,15 @@ How each pair is computed (all functions take one instance; vmap them):
   (Ericson's segment-segment algorithm) are found on constants and the
   distance differentiated at those fixed parameters, which by the envelope
   theorem is the exact gradient; minus the radii, negative in penetration.
-* **capsule-box**: an *inner solve*. The signed distance from a point of the
-  axis to the box is a convex function of the axis parameter ``t`` in
-  [0, 1], so a fixed number of golden-section steps finds its minimiser
-  ``t*``; the value is re-evaluated at ``stop_gradient(t*)`` (again exact by
-  the envelope theorem). Minus the radius; in penetration it is minus the
-  depth of the axis's deepest point inside the box, minus the radius.
+* **capsule-box**: an exact inner minimisation. The signed distance from a
+  point of the axis to the box is a convex, piecewise smooth function of
+  the axis parameter ``t`` in [0, 1]; its minimiser is one of 43 candidates
+  in closed form (ends, face- and mid-plane crossings, medial planes, edge and
+  corner stationary points), all evaluated at once. The distance is then
+  differentiated through the selected closed-form ``t*`` (the envelope
+  theorem alone fails where the minimum is a kink, on a medial plane).
+  Minus the radius; in penetration it is minus the depth of the axis's
+  deepest point inside the box, minus the radius.
 * **box-box**: the separating-axis theorem over the 15 axes (3 face normals
   of each box and their 9 cross products). Each axis gives the gap between
   the boxes' projections; the largest gap is a lower bound on the distance
@@ -54,9 +57,6 @@ __all__ = [
 
 #: Temperature (m) of the smooth maximum over the separating axes of two boxes.
 BOX_SMOOTHING = 5e-4
-#: Golden-section steps of the inner solves: the bracket shrinks to 0.618^k.
-INNER_STEPS = 28
-_GOLDEN = (np.sqrt(5.0) - 1.0) / 2.0
 
 Vec3 = Float[Array, "3"]
 
@@ -81,37 +81,6 @@ def point_box_distance(p: Vec3, rotation: Float[Array, "3 3"], center: Vec3, hal
     return outside + inside
 
 
-def _golden_minimise(f, steps: int = INNER_STEPS) -> jax.Array:
-    """Minimiser in [0, 1] of a convex scalar function (no gradient flows)."""
-
-    def body(_, bracket):
-        lo, hi = bracket
-        left = hi - _GOLDEN * (hi - lo)
-        right = lo + _GOLDEN * (hi - lo)
-        go_left = f(left) < f(right)
-        return jnp.where(go_left, lo, left), jnp.where(go_left, right, hi)
-
-    lo, hi = jax.lax.fori_loop(0, steps, body, (jnp.zeros(()), jnp.ones(())))
-    t = 0.5 * (lo + hi)
-    # The minimum of a convex function on [0, 1] may sit at an end point.
-    candidates = jnp.stack([jnp.zeros(()), t, jnp.ones(())])
-    values = jax.vmap(f)(candidates)
-    return candidates[jnp.argmin(values)]
-
-
-def _segment_min(distance_at, a: Vec3, b: Vec3, *shape: jax.Array) -> jax.Array:
-    """min over t of ``distance_at(a + t (b - a), *shape)`` by an inner solve.
-
-    The minimiser is found on constants (no tangents flow through the loop,
-    which keeps forward- and reverse-mode Jacobians cheap), then the value
-    is taken at it with gradients (the envelope theorem).
-    """
-    a0, b0 = jax.lax.stop_gradient(a), jax.lax.stop_gradient(b)
-    shape0 = jax.lax.stop_gradient(shape)
-    t = _golden_minimise(lambda s: distance_at(a0 + s * (b0 - a0), *shape0))
-    return distance_at(a + t * (b - a), *shape)
-
-
 def segment_closest_parameters(a1: Vec3, b1: Vec3, a2: Vec3, b2: Vec3) -> tuple[jax.Array, jax.Array]:
     """Parameters (s, t) in [0, 1]^2 of the closest points of two segments.
 
@@ -125,7 +94,9 @@ def segment_closest_parameters(a1: Vec3, b1: Vec3, a2: Vec3, b2: Vec3) -> tuple[
     denom = a * e - b * b
     safe_a, safe_e = jnp.maximum(a, tiny), jnp.maximum(e, tiny)
     # General case: s from the unclamped solution (0 when parallel), then t.
-    s = jnp.where(denom > tiny * jnp.maximum(a * e, tiny), jnp.clip((b * f - c * e) / jnp.maximum(denom, tiny), 0.0, 1.0), 0.0)
+    s = jnp.where(
+        denom > tiny * jnp.maximum(a * e, tiny), jnp.clip((b * f - c * e) / jnp.maximum(denom, tiny), 0.0, 1.0), 0.0
+    )
     t = (b * s + f) / safe_e
     s = jnp.where(t < 0.0, jnp.clip(-c / safe_a, 0.0, 1.0), jnp.where(t > 1.0, jnp.clip((b - c) / safe_a, 0.0, 1.0), s))
     t = jnp.clip(t, 0.0, 1.0)
@@ -136,9 +107,7 @@ def segment_closest_parameters(a1: Vec3, b1: Vec3, a2: Vec3, b2: Vec3) -> tuple[
     return s, t
 
 
-def capsule_capsule_distance(
-    a1: Vec3, b1: Vec3, r1: jax.Array, a2: Vec3, b2: Vec3, r2: jax.Array
-) -> jax.Array:
+def capsule_capsule_distance(a1: Vec3, b1: Vec3, r1: jax.Array, a2: Vec3, b2: Vec3, r2: jax.Array) -> jax.Array:
     """Signed distance between two capsules (spheres when a == b).
 
     Closed form: the closest points of the two axes, found on constants and
@@ -148,11 +117,63 @@ def capsule_capsule_distance(
     return _norm(a1 + s * (b1 - a1) - a2 - t * (b2 - a2)) - r1 - r2
 
 
+def segment_box_parameter(a: Vec3, b: Vec3, rotation: Float[Array, "3 3"], center: Vec3, half: Vec3) -> jax.Array:
+    """The point ``a + t (b - a)`` of a segment deepest in (or nearest to) a box.
+
+    The signed distance to a box along a line is convex and piecewise smooth,
+    so its minimum on [0, 1] is at an end, where the line crosses a face
+    plane or a mid plane, on a medial plane inside the box (two faces equally near), or at
+    the stationary point of the distance to an edge or a corner outside. All
+    43 candidates are evaluated and the best one taken: exact, without
+    iterations or branches.
+    """
+    origin = rotation.T @ (a - center)
+    direction = rotation.T @ (b - a)
+    tiny = 1e-12
+
+    def safe_div(num, den):
+        return jnp.where(jnp.abs(den) > tiny, num / jnp.where(jnp.abs(den) > tiny, den, 1.0), 0.0)
+
+    candidates = [jnp.zeros(()), jnp.ones(())]
+    for i in range(3):
+        # The face planes, and the mid plane where |p_i| has its kink.
+        for offset in (-half[i], half[i], 0.0):
+            candidates.append(safe_div(offset - origin[i], direction[i]))
+    for i, j in ((0, 1), (0, 2), (1, 2)):
+        for si in (-1.0, 1.0):
+            for sj in (-1.0, 1.0):
+                # Medial plane: si p_i - h_i = sj p_j - h_j.
+                num = half[i] - half[j] - si * origin[i] + sj * origin[j]
+                candidates.append(safe_div(num, si * direction[i] - sj * direction[j]))
+                # Nearest to the edge (si h_i, sj h_j): minimise sum (s p - h)^2.
+                num = si * half[i] * direction[i] + sj * half[j] * direction[j]
+                num = num - origin[i] * direction[i] - origin[j] * direction[j]
+                candidates.append(safe_div(num, direction[i] ** 2 + direction[j] ** 2))
+    for si in (-1.0, 1.0):
+        for sj in (-1.0, 1.0):
+            for sk in (-1.0, 1.0):
+                signs = jnp.array([si, sj, sk])
+                num = jnp.sum(signs * half * direction - origin * direction)
+                candidates.append(safe_div(num, jnp.sum(direction**2)))
+    t = jnp.clip(jnp.stack(candidates), 0.0, 1.0)
+    points = origin[None, :] + t[:, None] * direction[None, :]
+    q = jnp.abs(points) - half[None, :]
+    values = _norm(jnp.maximum(q, 0.0)) + jnp.minimum(jnp.max(q, axis=1), 0.0)
+    return t[jnp.argmin(values)]
+
+
 def capsule_box_distance(
     a: Vec3, b: Vec3, radius: jax.Array, rotation: Float[Array, "3 3"], center: Vec3, half: Vec3
 ) -> jax.Array:
-    """Signed distance between a capsule and a box."""
-    return _segment_min(point_box_distance, a, b, rotation, center, half) - radius
+    """Signed distance between a capsule and a box.
+
+    The deepest or nearest point of the axis (:func:`segment_box_parameter`)
+    is differentiated as the closed form it is: where the minimum sits on a
+    kink (a medial plane inside the box) the envelope theorem does not hold,
+    and the parameter's own derivative carries the rest.
+    """
+    t = segment_box_parameter(a, b, rotation, center, half)
+    return point_box_distance(a + t * (b - a), rotation, center, half) - radius
 
 
 def capsule_halfspace_distance(
@@ -190,11 +211,7 @@ def box_box_distance(
     usable = cross_norm > 1e-6
     axes = jnp.concatenate([face_axes, cross / jnp.maximum(cross_norm, 1e-6)[:, None]], axis=0)
     offset = center2 - center1
-    gaps = (
-        jnp.abs(axes @ offset)
-        - jnp.abs(axes @ rotation1) @ half1
-        - jnp.abs(axes @ rotation2) @ half2
-    )
+    gaps = jnp.abs(axes @ offset) - jnp.abs(axes @ rotation1) @ half1 - jnp.abs(axes @ rotation2) @ half2
     gaps = jnp.where(jnp.concatenate([jnp.ones(6, bool), usable]), gaps, -1e3)
     tau = BOX_SMOOTHING
     return tau * jax.nn.logsumexp(gaps / tau) - tau * np.log(15.0)

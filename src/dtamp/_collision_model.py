@@ -28,6 +28,7 @@ import hashlib
 import json
 import xml.etree.ElementTree as ET
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -80,9 +81,7 @@ class CollisionModel:
     @property
     def primitives(self) -> list[tuple[str, int]]:
         """Every primitive id, capsules first."""
-        return [("capsule", k) for k in range(len(self.capsule_link))] + [
-            ("box", k) for k in range(len(self.box_link))
-        ]
+        return [("capsule", k) for k in range(len(self.capsule_link))] + [("box", k) for k in range(len(self.box_link))]
 
     def body_of(self, prim: tuple[str, int]) -> int:
         """The chain body a primitive moves with."""
@@ -151,15 +150,13 @@ def _geometry_points(geometry: ET.Element, urdf_dir: Path) -> tuple[np.ndarray, 
         r, length = float(child.get("radius", "0")), float(child.get("length", "0"))
         angles = np.linspace(0, 2 * np.pi, 32, endpoint=False)
         ring = np.stack([r * np.cos(angles), r * np.sin(angles)], axis=1)
-        return np.concatenate(
-            [np.column_stack([ring, np.full(32, z)]) for z in (-0.5 * length, 0.5 * length)]
-        ), None
+        return np.concatenate([np.column_stack([ring, np.full(32, z)]) for z in (-0.5 * length, 0.5 * length)]), None
     if child.tag == "mesh":
         import trimesh
 
         path = resolve_mesh_filename(child.get("filename", ""), urdf_dir)
         scale = np.array([float(v) for v in child.get("scale", "1 1 1").split()])
-        mesh = trimesh.load(str(path), force="mesh")
+        mesh: Any = trimesh.load(str(path), force="mesh")
         return np.asarray(mesh.vertices, dtype=float) * scale, None
     return np.zeros((0, 3)), None
 
@@ -240,16 +237,27 @@ def _fit(model: RobotModel) -> dict:
         if len(parts) == 1 and parts[0][2] is not None:
             origin, _, half = parts[0]
             boxes.append(
-                {"link": name, "body": body, "in_body": (link_in_body @ origin).tolist(), "in_link": origin.tolist(),
-                 "half": half.tolist()}
+                {
+                    "link": name,
+                    "body": body,
+                    "in_body": (link_in_body @ origin).tolist(),
+                    "in_link": origin.tolist(),
+                    "half": half.tolist(),
+                }
             )
             continue
         points = np.concatenate([(o[:3, :3] @ p.T).T + o[:3, 3] for o, p, _ in parts if len(p)], axis=0)
         a, b, radius = fit_capsule(points)
-        to_body = lambda v: link_in_body[:3, :3] @ v + link_in_body[:3, 3]  # noqa: E731
+        rot, shift = link_in_body[:3, :3], link_in_body[:3, 3]
         capsules.append(
-            {"link": name, "body": body, "a": to_body(a).tolist(), "b": to_body(b).tolist(), "radius": radius,
-             "in_link": [a.tolist(), b.tolist()]}
+            {
+                "link": name,
+                "body": body,
+                "a": (rot @ a + shift).tolist(),
+                "b": (rot @ b + shift).tolist(),
+                "radius": radius,
+                "in_link": [a.tolist(), b.tolist()],
+            }
         )
     if model.gripper_capsule is not None:
         # The gripper hangs from the flange: its capsule in the flange body.
@@ -258,8 +266,14 @@ def _fit(model: RobotModel) -> dict:
         ee = flange_in_body @ model.ee_offset
         ends = [ee[:3, :3] @ np.array([0.0, 0.0, z]) + ee[:3, 3] for z in (z0, z1)]
         capsules.append(
-            {"link": "dtamp_gripper", "body": flange_body, "a": ends[0].tolist(), "b": ends[1].tolist(),
-             "radius": float(radius), "in_link": [[0.0, 0.0, z0], [0.0, 0.0, z1]]}
+            {
+                "link": "dtamp_gripper",
+                "body": flange_body,
+                "a": ends[0].tolist(),
+                "b": ends[1].tolist(),
+                "radius": float(radius),
+                "in_link": [[0.0, 0.0, z0], [0.0, 0.0, z1]],
+            }
         )
     # Drop token geometry (ur_description's 1 cm ee_link cube): it guards nothing.
     capsules = [c for c in capsules if c["radius"] + 0.5 * np.linalg.norm(np.subtract(c["a"], c["b"])) >= 0.01]
@@ -330,12 +344,7 @@ def point_box_distance_np(points: np.ndarray, rotation: np.ndarray, center: np.n
 
 def _select_self_pairs(model: RobotModel, cm: CollisionModel) -> list:
     prims = cm.primitives
-    candidates = [
-        (p, q)
-        for a, p in enumerate(prims)
-        for q in prims[a + 1 :]
-        if abs(cm.body_of(p) - cm.body_of(q)) > 1
-    ]
+    candidates = [(p, q) for a, p in enumerate(prims) for q in prims[a + 1 :] if abs(cm.body_of(p) - cm.body_of(q)) > 1]
     if not candidates:
         return []
     mount = np.eye(4)
@@ -404,7 +413,6 @@ def describe(model: RobotModel) -> str:
         lines.append(f"    box     {link:<28} {size} m")
     lines.append(f"    {len(cm.self_pairs)} self-collision pairs")
     return "\n".join(lines)
-
 
 
 def robot_obstacle_penetration(model: RobotModel, mount: np.ndarray, q: np.ndarray, obstacle) -> tuple[float, str]:

@@ -8,7 +8,12 @@ __all__ = ["box_box_penetration", "box_box_separation"]
 
 
 def box_box_separation(
-    rotation1: np.ndarray, center1: np.ndarray, half1: np.ndarray, rotation2: np.ndarray, center2: np.ndarray, half2: np.ndarray
+    rotation1: np.ndarray,
+    center1: np.ndarray,
+    half1: np.ndarray,
+    rotation2: np.ndarray,
+    center2: np.ndarray,
+    half2: np.ndarray,
 ) -> float:
     """Largest separating-axis gap between two boxes: > 0 apart, minus the penetration depth if overlapping."""
     axes = [*rotation1.T, *rotation2.T]
@@ -24,7 +29,12 @@ def box_box_separation(
 
 
 def box_box_penetration(
-    rotation1: np.ndarray, center1: np.ndarray, half1: np.ndarray, rotation2: np.ndarray, center2: np.ndarray, half2: np.ndarray
+    rotation1: np.ndarray,
+    center1: np.ndarray,
+    half1: np.ndarray,
+    rotation2: np.ndarray,
+    center2: np.ndarray,
+    half2: np.ndarray,
 ) -> float:
     """Penetration depth of two boxes (0 when apart or touching)."""
     return max(0.0, -box_box_separation(rotation1, center1, half1, rotation2, center2, half2))

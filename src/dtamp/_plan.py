@@ -21,6 +21,7 @@ from typing import Any
 import numpy as np
 
 from dtamp import _hermite
+from dtamp._collision_model import collision_model
 from dtamp._rotations import matrix_to_pose_np, rotvec_to_matrix
 from dtamp._scene import Scene
 from dtamp._solver import SolveReport
@@ -238,6 +239,7 @@ class Result:
                     "node_times": node_times,
                     "node_q": self.x[layout.joint[i]].tolist(),
                     "node_qd": self.x[layout.joint_rate[i]].tolist(),
+                    "collision": collision_model(robot.model).to_list(),
                 }
             )
         objects = [
@@ -277,6 +279,16 @@ class Result:
                 }
                 for s in scene.surfaces
             ],
+            "obstacles": [
+                {
+                    "name": o.name,
+                    "size": o.size.tolist(),
+                    "pose": matrix_to_pose_np(o.pose.matrix()).tolist(),
+                    "support": o.support,
+                }
+                for o in scene.obstacles
+            ],
+            "collision": dataclasses.asdict(scene.collision),
             "weights": weights,
             "segment_weights": {
                 f"{r.name}/{o.name}": self.segment_weights[i, j].tolist()

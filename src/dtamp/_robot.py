@@ -508,7 +508,7 @@ def get_builtin_model(name: str) -> RobotModel:
 #: The omnidirectional platform of the mobile Kinova: footprint, height, and
 #: where the arm stands on it (x forward from the platform centre).
 MOBILE_PLATFORM_SIZE = (0.5, 0.4, 0.3)
-MOBILE_ARM_OFFSET = 0.15
+MOBILE_ARM_OFFSET = 0.2
 #: Travel of the planar base joints (m) and yaw range (rad).
 MOBILE_BASE_TRAVEL = 4.0
 
@@ -589,5 +589,9 @@ def _kinova_mobile() -> RobotModel:
         flange_link=arm.flange_link,
         ee_offset=arm.ee_offset,
         name="kinova_mobile",
-        default_rest=np.concatenate([np.zeros(3), arm.default_rest]),
+        # A ready pose: the hand 0.35 m ahead of the arm, 0.35 m above the
+        # floor, pointing down, clear of the platform (found by IK). The
+        # folded home pose of the fixed arm would have to swing the hand
+        # past the platform's front edge to reach the floor.
+        default_rest=np.array([0.0, 0.0, 0.0, -1.5428, 3.7756, 0.9851, -3.1416, 2.7905, -0.0039]),
     )

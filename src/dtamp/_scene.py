@@ -578,8 +578,12 @@ def _check_obstacles(reader: _Reader, scene: Scene) -> None:
             pose: Pose = getattr(obj, which)
             for obstacle in scene.obstacles:
                 depth = box_box_penetration(
-                    pose.rotation, pose.position, 0.5 * obj.size,
-                    obstacle.pose.rotation, obstacle.pose.position, obstacle.half,
+                    pose.rotation,
+                    pose.position,
+                    0.5 * obj.size,
+                    obstacle.pose.rotation,
+                    obstacle.pose.position,
+                    obstacle.half,
                 )
                 if depth > 1e-3:
                     raise reader.fail(

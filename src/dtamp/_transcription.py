@@ -393,7 +393,7 @@ def _family_terms(residual, kind, weight, mode, x, penalty, idx, params):
         return value, value
 
     if callable(mode):
-        value, jac = jax.vmap(mode)(x[idx], params)
+        value, jac = jax.vmap(mode)(x[idx], params)  # pyright: ignore[reportGeneralTypeIssues]
     else:
         differentiate = jax.jacfwd if mode == "fwd" else jax.jacrev
         jac, value = jax.vmap(differentiate(with_aux, has_aux=True))(x[idx], params)

@@ -10,7 +10,11 @@ SciPy. A plan passes when
   equals ``ee_pose * object_in_ee`` (corners within 5 mm);
 * ``resting``: while nobody holds an object it lies with a face down on the
   surface under it (5 mm) and does not move (5 mm);
-* ``start_goal``: objects start at ``start`` and end at ``goal`` (5 mm).
+* ``start_goal``: objects start at ``start`` and end at ``goal`` (5 mm);
+* ``collision``: no two bodies penetrate deeper than 5 mm at any sample:
+  the collision meshes of the written URDFs (as convex hulls, with
+  python-fcl) at ``q``, the objects' boxes, the obstacles and the floor
+  (see :func:`check_collisions` for the pairs).
 """
 
 from __future__ import annotations
@@ -98,8 +102,13 @@ def _surface_height(surfaces: list[dict[str, Any]], xy: np.ndarray) -> float:
     return float(best)
 
 
-def check_result(directory: str | Path) -> CheckReport:
+def check_result(directory: str | Path, collisions: bool = True) -> CheckReport:
     """Check the physics of ``directory/result.json``.
+
+    Args:
+        directory: The folder of a result.
+        collisions: Also check collisions between the collision meshes
+            (:func:`check_collisions`).
 
     Raises:
         FileNotFoundError: No result.json in the folder.
@@ -197,4 +206,272 @@ def check_result(directory: str | Path) -> CheckReport:
             rest_anchor = anchor
             amount = max(amount, _corner_distance(pose, anchor, corners))
             record("resting", name, times[k], amount, POSE_TOLERANCE)
+    if collisions:
+        worst["collision"], found = check_collisions(directory, data)
+        failures.extend(found)
     return CheckReport(worst=worst, failures=failures)
+
+
+# ---------------------------------------------------------------------------
+# Collisions: the collision meshes of the written URDFs, with python-fcl.
+
+#: Deepest penetration (m) a plan may have between any two bodies.
+PENETRATION_TOLERANCE = 5e-3
+#: A robot's hand may touch an object while its weight is at least this
+#: within one segment (the solver's rule, see docs/method.md).
+HAND_CONTACT_WEIGHT = 0.25
+
+
+def _convex(mesh: Any) -> tuple[Any, np.ndarray]:
+    """An fcl convex shape (the convex hull of a trimesh) and its vertices."""
+    import fcl
+
+    hull = mesh.convex_hull
+    vertices = np.asarray(hull.vertices, dtype=float)
+    faces = np.hstack([np.full((len(hull.faces), 1), 3), hull.faces]).astype(np.int64).ravel()
+    return fcl.Convex(vertices, len(hull.faces), faces), vertices
+
+
+def _collision_geometry(element: Any, urdf_dir: Path) -> Any:
+    """A trimesh of one URDF collision element in its link frame."""
+    import trimesh
+
+    geometry = element.geometry
+    if geometry.box is not None:
+        mesh = trimesh.creation.box(extents=geometry.box.size)
+    elif geometry.cylinder is not None:
+        mesh = trimesh.creation.cylinder(radius=geometry.cylinder.radius, height=geometry.cylinder.length)
+    elif geometry.sphere is not None:
+        mesh = trimesh.creation.icosphere(subdivisions=2, radius=geometry.sphere.radius)
+    elif geometry.mesh is not None:
+        path = Path(geometry.mesh.filename)
+        mesh = trimesh.load(str(path if path.is_absolute() else urdf_dir / path), force="mesh")
+        if geometry.mesh.scale is not None:
+            mesh.apply_scale(geometry.mesh.scale)
+    else:
+        return None
+    origin = element.origin if element.origin is not None else np.eye(4)
+    mesh.apply_transform(origin)
+    return mesh
+
+
+@dataclasses.dataclass
+class _Body:
+    """One collision body of the plan: a robot link, an object or an obstacle."""
+
+    owner: str  # robot name, "object:NAME" or "obstacle:NAME"
+    name: str  # link name, or the object/obstacle name
+    shape: tuple[Any, np.ndarray]  # fcl shape and its vertices
+    group: int = -1  # rigid group within its robot (links joined by fixed joints)
+    hand: bool = False
+
+
+def _robot_bodies(robot: dict[str, Any], directory: Path) -> tuple[list[_Body], Any, dict[int, set[int]]]:
+    import yourdfpy
+
+    path = directory / robot["urdf"]
+    urdf = yourdfpy.URDF.load(str(path), load_meshes=False, build_collision_scene_graph=False)
+    joints = {j.child: j for j in urdf.robot.joints}
+    # Rigid groups: a link belongs to the group of its parent across fixed joints.
+    group_of: dict[str, int] = {}
+
+    def group(link: str) -> int:
+        if link not in group_of:
+            joint = joints.get(link)
+            if joint is None or joint.type != "fixed":
+                group_of[link] = len(group_of)
+            else:
+                group_of[link] = group(joint.parent)
+        return group_of[link]
+
+    adjacent: dict[int, set[int]] = {}
+    for joint in urdf.robot.joints:
+        if joint.type != "fixed":
+            a, b = group(joint.parent), group(joint.child)
+            adjacent.setdefault(a, set()).add(b)
+            adjacent.setdefault(b, set()).add(a)
+    hand_groups = {group(robot["ee_link"])}
+    # Everything hanging below the end effector's group (fingers) is hand too.
+    changed = True
+    while changed:
+        changed = False
+        for joint in urdf.robot.joints:
+            if group(joint.parent) in hand_groups and group(joint.child) not in hand_groups:
+                hand_groups.add(group(joint.child))
+                changed = True
+    bodies = []
+    for link in urdf.robot.links:
+        meshes = [m for m in (_collision_geometry(c, path.parent) for c in link.collisions) if m is not None]
+        if not meshes:
+            continue
+        # One convex shape per collision element keeps links made of several
+        # elements (the UR5's written gripper: cylinder + spheres) tight.
+        for k, part in enumerate(meshes):
+            bodies.append(
+                _Body(
+                    robot["name"],
+                    f"{link.name}#{k}" if len(meshes) > 1 else link.name,
+                    _convex(part),
+                    group=group(link.name),
+                    hand=group(link.name) in hand_groups,
+                )
+            )
+    return bodies, urdf, adjacent
+
+
+def check_collisions(directory: str | Path, data: dict[str, Any] | None = None) -> tuple[float, list[CheckFailure]]:
+    """Deepest penetration between collision meshes over the plan's samples.
+
+    Pairs checked: links of different robots; links of one robot that are
+    not rigidly joined, not joined by one joint and not already penetrating
+    at t = 0 (the start configuration, fixed by the scene); robot links and
+    obstacles, the floor and objects; objects with obstacles and each other.
+    A robot's hand (the links rigidly attached to its end effector, and
+    below) may touch an object while its weight for it is at least 1/4
+    within one segment of the sample, so that grasping is not a collision.
+
+    Returns:
+        The deepest penetration (m) and one failure per pair and sample
+        deeper than :data:`PENETRATION_TOLERANCE`.
+    """
+    import fcl
+    import trimesh
+
+    directory = Path(directory)
+    plan: dict[str, Any] = json.loads((directory / "result.json").read_text()) if data is None else data
+    data = plan
+    times = np.asarray(data["t"])
+    horizon = float(data["horizon"])
+    segment = horizon / (int(data["nodes"]) - 1)
+    bodies: list[_Body] = []
+    robots = []
+    for robot in data["robots"]:
+        robot_bodies, urdf, adjacent = _robot_bodies(robot, directory)
+        robots.append((robot, urdf, list(range(len(bodies), len(bodies) + len(robot_bodies))), adjacent))
+        bodies.extend(robot_bodies)
+    for obj in data["objects"]:
+        bodies.append(_Body(f"object:{obj['name']}", obj["name"], _convex(trimesh.creation.box(extents=obj["size"]))))
+    for obstacle in data.get("obstacles") or []:
+        shape = _convex(trimesh.creation.box(extents=obstacle["size"]))
+        bodies.append(_Body(f"obstacle:{obstacle['name']}", obstacle["name"], shape))
+    floors = [s for s in data.get("surfaces") or [] if s.get("extent") is None]
+    if floors:
+        shape = _convex(trimesh.creation.box(extents=[100.0, 100.0, 1.0]))
+        bodies.append(_Body("obstacle:floor", "floor", shape))
+    objects = [CollisionObjectState(b) for b in bodies]
+
+    def transforms(k: int) -> None:
+        for robot, urdf, indices, _ in robots:
+            urdf.update_cfg(dict(zip(robot["joint_names"], robot["q"][k], strict=True)))
+            frames: dict[str, np.ndarray] = {}
+            for n in indices:
+                link = bodies[n].name.split("#")[0]
+                if link not in frames:
+                    frames[link] = urdf.get_transform(link, "world")
+                objects[n].set(frames[link])
+        for obj in data["objects"]:
+            index = next(n for n, b in enumerate(bodies) if b.owner == f"object:{obj['name']}")
+            objects[index].set(_pose_matrix(np.asarray(obj["pose"][k])))
+        for n, body in enumerate(bodies):
+            if body.owner.startswith("obstacle:") and k == 0:
+                if body.name == "floor":
+                    pose = np.eye(4)
+                    pose[2, 3] = floors[0]["height"] - 0.5
+                else:
+                    obstacle = next(o for o in data["obstacles"] if o["name"] == body.name)
+                    pose = _pose_matrix(np.asarray(obstacle["pose"]))
+                objects[n].set(pose)
+
+    holds: dict[tuple[str, str], np.ndarray] = {}
+    # Within one segment of a sample where the robot holds the object; the
+    # samples of a segment stop one sample short of its end node, so the
+    # window is one sample spacing wider.
+    window = segment + (float(times[1] - times[0]) if len(times) > 1 else 0.0) + 1e-9
+    for robot in data["robots"]:
+        for obj in data["objects"]:
+            held = np.asarray(data["weights"][f"{robot['name']}/{obj['name']}"]) >= HAND_CONTACT_WEIGHT
+            near = np.zeros(len(times), dtype=bool)
+            for k in np.flatnonzero(held):
+                near |= np.abs(times - times[k]) <= window
+            holds[(robot["name"], obj["name"])] = near
+
+    robot_adjacency = {robot["name"]: adjacent for robot, _, _, adjacent in robots}
+    pairs = []
+    for a in range(len(bodies)):
+        for b in range(a + 1, len(bodies)):
+            ba, bb = bodies[a], bodies[b]
+            if ba.owner.startswith("obstacle:") and bb.owner.startswith("obstacle:"):
+                continue
+            if ba.owner == bb.owner:
+                if ba.owner.startswith(("object:", "obstacle:")):
+                    continue
+                if ba.group == bb.group or bb.group in robot_adjacency[ba.owner].get(ba.group, set()):
+                    continue
+            pairs.append((a, b))
+
+    request = fcl.CollisionRequest(num_max_contacts=1, enable_contact=True)
+
+    def depth(a: int, b: int) -> float:
+        result = fcl.CollisionResult()
+        if not fcl.collide(objects[a].fcl, objects[b].fcl, request, result):
+            return 0.0
+        return max((float(c.penetration_depth) for c in result.contacts), default=0.0)
+
+    transforms(0)
+    structural = {
+        (a, b) for a, b in pairs if bodies[a].owner == bodies[b].owner and depth(a, b) > PENETRATION_TOLERANCE
+    }
+    structural |= {
+        (a, b)
+        for a, b in pairs
+        if "obstacle:floor" in (bodies[a].owner, bodies[b].owner)
+        and not any(bodies[n].owner.startswith("object:") for n in (a, b))
+        and depth(a, b) > PENETRATION_TOLERANCE
+    }
+    worst, failures = 0.0, []
+    reported: set[tuple[int, int]] = set()
+    for k, t in enumerate(times):
+        transforms(k)
+        for a, b in pairs:
+            if (a, b) in structural:
+                continue
+            ba, bb = bodies[a], bodies[b]
+            robot_body, object_body = (ba, bb) if bb.owner.startswith("object:") else (bb, ba)
+            if robot_body.hand and object_body.owner.startswith("object:") and robot_body.owner in robot_adjacency:
+                if holds[(robot_body.owner, object_body.name)][k]:
+                    continue
+            if not objects[a].near(objects[b]):
+                continue
+            d = depth(a, b)
+            worst = max(worst, d)
+            if d > PENETRATION_TOLERANCE and (a, b) not in reported:
+                reported.add((a, b))
+                subject = f"{_label(ba)} / {_label(bb)}"
+                failures.append(CheckFailure("collision", subject, float(t), d, PENETRATION_TOLERANCE))
+    return worst, failures
+
+
+def _label(body: _Body) -> str:
+    return body.name if body.owner.startswith(("object:", "obstacle:")) else f"{body.owner}.{body.name}"
+
+
+class CollisionObjectState:
+    """An fcl object with a bounding sphere for a cheap first test."""
+
+    def __init__(self, body: _Body):
+        import fcl
+
+        shape, vertices = body.shape
+        self.fcl = fcl.CollisionObject(shape, fcl.Transform())
+        self.local_center = vertices.mean(axis=0)
+        self.radius = float(np.max(np.linalg.norm(vertices - self.local_center, axis=1)))
+        self.center = self.local_center
+
+    def set(self, pose: np.ndarray) -> None:
+        import fcl
+
+        self.fcl.setTransform(fcl.Transform(pose[:3, :3], pose[:3, 3]))
+        self.center = pose[:3, :3] @ self.local_center + pose[:3, 3]
+
+    def near(self, other: CollisionObjectState) -> bool:
+        return float(np.linalg.norm(self.center - other.center)) <= self.radius + other.radius

@@ -364,6 +364,23 @@ def cmd_info(args: argparse.Namespace) -> int:
     if error or scene is None:
         return _error(error or "no scene")
     print(_describe_scene(scene, build_problem(scene)))
+    from dtamp._collision_model import describe
+
+    print()
+    if scene.collision.enabled:
+        print(
+            f"collision models (margin {scene.collision.margin:g} m, "
+            f"{scene.collision.samples_per_segment} samples per segment):"
+        )
+        for model in {r.model.name: r.model for r in scene.robots}.values():
+            print(f"  {model.name}:")
+            print(describe(model))
+        for obstacle in scene.obstacles:
+            size = " x ".join(f"{v:.3g}" for v in obstacle.size)
+            where = ", ".join(f"{v:.3g}" for v in obstacle.pose.position)
+            print(f"  obstacle {obstacle.name}: box {size} m at ({where})")
+    else:
+        print("collision avoidance: off")
     return EXIT_OK
 
 

@@ -12,14 +12,14 @@ primitives, so the work grows linearly with pairs x samples:
 * ``object_collision``: robot primitives against an object's box. The
   primitives on a robot's last body (the hand, which must touch what it
   grasps) are switched off smoothly by the association weights: their rows
-  are ``(1 - omega) (d - margin)`` with
-  ``1 - omega = prod (1 - min(2 w, 1))^2`` over the segment's weight and its
-  neighbours'. The switch is fully off once the robot holds the object
-  (``w >= 1/2``, the rule of the plan's events) on the segment or a
-  neighbouring one, so the hand may close on an object during the segment
-  before a pick, while it holds it, and during the segment after a place;
-  it is fully on at ``w = 0``. Every other link keeps clear of every object
-  at all times.
+  are ``(1 - omega) (d - margin)`` with ``1 - omega = prod_m S(w_m)`` over
+  the segment's weight and its neighbours', ``S`` a smoothstep from 1 at
+  ``w <= 1/4`` to 0 at ``w >= 1/2`` (the weight of holding, as for the
+  plan's events). So the hand may close on an object during the segment
+  before a pick, while it holds it, and during the segment after a place,
+  and the constraint is whole wherever the robot's weight stays below 1/4
+  (``dtamp check`` exempts the hand by the same rule). Every other link
+  keeps clear of every object at all times.
 * ``object_environment_collision`` and ``object_object_collision``: object
   boxes against obstacles, the floor and each other (``object_margin``,
   default 0: objects may touch, not penetrate).
@@ -56,7 +56,7 @@ from dtamp._collision import (
     capsule_capsule_distance,
     capsule_halfspace_distance,
 )
-from dtamp._collision_model import CollisionModel, _random_configurations, collision_model, point_box_distance_np
+from dtamp._collision_model import _random_configurations, collision_model, point_box_distance_np
 from dtamp._robot import RobotModel
 from dtamp._rotations import rotvec_to_matrix
 from dtamp._transcription import ResidualFamily, TranscriptionContext, register_term
@@ -180,11 +180,14 @@ def _pair_linearization(pairs: _Pairs, geometry: jax.Array, geometry_jac: jax.Ar
             value = jnp.atleast_1d(fn(v, c))
             return value, value
 
-        grad, value = jax.vmap(jax.jacrev(with_aux, has_aux=True))(geometry[gather], jnp.asarray(pairs.constants[kernel]))
+        grad, value = jax.vmap(jax.jacrev(with_aux, has_aux=True))(
+            geometry[gather], jnp.asarray(pairs.constants[kernel])
+        )
         count, per, width = grad.shape
         rows = row + np.arange(count * per).reshape(count, per)
         sensitivity = sensitivity.at[
-            np.broadcast_to(rows[:, :, None], (count, per, width)), np.broadcast_to(gather[:, None, :], (count, per, width))
+            np.broadcast_to(rows[:, :, None], (count, per, width)),
+            np.broadcast_to(gather[:, None, :], (count, per, width)),
         ].add(grad)
         values.append(value.reshape(-1))
         row += count * per
@@ -193,6 +196,17 @@ def _pair_linearization(pairs: _Pairs, geometry: jax.Array, geometry_jac: jax.Ar
 
 # ---------------------------------------------------------------------------
 # The family builder.
+
+
+#: A robot's hand may touch an object from this weight on (fully from 1/2,
+#: the weight of holding); ``dtamp check`` exempts the hand from the same one.
+HAND_CONTACT_WEIGHT = 0.25
+
+
+def hand_switch(w: jax.Array) -> jax.Array:
+    """Factor of a hand-object row per weight: 1 for w <= 1/4, 0 for w >= 1/2, smoothstep between."""
+    u = jnp.clip((0.5 - w) / (0.5 - HAND_CONTACT_WEIGHT), 0.0, 1.0)
+    return u * u * (3.0 - 2.0 * u)
 
 
 def _model_key(model: RobotModel) -> tuple:
@@ -220,6 +234,7 @@ class _FamilySpec:
         if source.kind == "robot":
             robot = b.scene.robots[source.index]
             cm = b.models[source.index]
+            assert value is not None
             frames = robot.model.body_frames(value, p[source.param])
             rot = jnp.stack([r for r, _ in frames])
             pos = jnp.stack([t for _, t in frames])
@@ -242,13 +257,11 @@ class _FamilySpec:
         return jnp.concatenate(parts)
 
     def switch(self, local: jax.Array) -> jax.Array:
-        """1 - omega: 1 when the robot holds the object on none of the segments, 0 when on any."""
+        """1 - omega: 1 when the robot touches the object on none of the segments, 0 when on any."""
         if not self.switch_weights:
             return jnp.ones(())
         w = local[local.shape[0] - self.switch_weights :]
-        # A robot holds an object at w >= 1/2 (as for events): from there on
-        # its hand may touch it. Squared so that the switch is C1 at w = 1/2.
-        return jnp.prod((1.0 - jnp.clip(2.0 * w, 0.0, 1.0)) ** 2)
+        return jnp.prod(hand_switch(w))
 
     def value(self, local: jax.Array, p: dict) -> jax.Array:
         d = _pair_values(self.pairs, self.geometry(local, p)) - self.margin
@@ -385,6 +398,7 @@ class _Builder:
             out.add("bb", np.concatenate([g1, g2]), c1 + c2, switched)
 
     def _add_floor(self, out: _PairsBuilder, s: _Source, p: Prim) -> None:
+        assert self.floor is not None
         c = self._primitive_constants(s, p)
         if p[0] == "capsule":
             out.add("cf", s.capsule_index(p[1]), [*c, self.floor])
@@ -448,8 +462,14 @@ class _Builder:
             self._add_pair(pairs, source, p1, source, p2)  # type: ignore[arg-type]
         layout = self.ctx.layout
         return self._family(
-            "self_collision", [source], pairs, self.margin, lambda k: [layout.robot_segment(i, k)], robot.name,
-            key=("self", _model_key(robot.model), cm.self_pairs), params={"mount": robot.mount.matrix()},
+            "self_collision",
+            [source],
+            pairs,
+            self.margin,
+            lambda k: [layout.robot_segment(i, k)],
+            robot.name,
+            key=("self", _model_key(robot.model), cm.self_pairs),
+            params={"mount": robot.mount.matrix()},
         )
 
     def environment_family(self, i: int) -> list[ResidualFamily]:
@@ -471,8 +491,12 @@ class _Builder:
             self._add_floor(pairs, source, prim)
         layout = self.ctx.layout
         return self._family(
-            "environment_collision", [source, obstacles], pairs, self.margin,
-            lambda k: [layout.robot_segment(i, k)], robot.name,
+            "environment_collision",
+            [source, obstacles],
+            pairs,
+            self.margin,
+            lambda k: [layout.robot_segment(i, k)],
+            robot.name,
             key=("environment", _model_key(robot.model), tuple(chosen), floor_prims),
             params={"mount": robot.mount.matrix(), **self._obstacle_params()},
         )
@@ -510,9 +534,13 @@ class _Builder:
         # Pairs of robots with the same models and pair lists (neighbours in
         # a chain) share one family.
         return self._family(
-            "robot_collision", [s1, s2], pairs,
-            self.margin, lambda k: [layout.robot_segment(i1, k), layout.robot_segment(i2, k)],
-            f"{r1.name}/{r2.name}", key=("robots", _model_key(r1.model), _model_key(r2.model), tuple(chosen)),
+            "robot_collision",
+            [s1, s2],
+            pairs,
+            self.margin,
+            lambda k: [layout.robot_segment(i1, k), layout.robot_segment(i2, k)],
+            f"{r1.name}/{r2.name}",
+            key=("robots", _model_key(r1.model), _model_key(r2.model), tuple(chosen)),
             params={"mount": r1.mount.matrix(), "mount_other": r2.mount.matrix()},
         )
 
@@ -533,12 +561,20 @@ class _Builder:
         families = []
         for count, segments in groups.items():
             families += self._family(
-                "object_collision", [source, box], pairs, self.margin,
+                "object_collision",
+                [source, box],
+                pairs,
+                self.margin,
                 lambda k: [
-                    layout.robot_segment(i, k), layout.object_segment(j, k), layout.weight[i, j, _neighbours(k, n_seg)]
+                    layout.robot_segment(i, k),
+                    layout.object_segment(j, k),
+                    layout.weight[i, j, _neighbours(k, n_seg)],
                 ],
-                self.ctx.pair_names[i][j], key=("robot_object", _model_key(robot.model), tuple(obj.size), count),
-                params={"mount": robot.mount.matrix()}, segments=segments, switch_weights=count,
+                self.ctx.pair_names[i][j],
+                key=("robot_object", _model_key(robot.model), tuple(obj.size), count),
+                params={"mount": robot.mount.matrix()},
+                segments=segments,
+                switch_weights=count,
             )
         return families
 
@@ -553,9 +589,14 @@ class _Builder:
             self._add_floor(pairs, box, ("box", 0))
         layout = self.ctx.layout
         return self._family(
-            "object_environment_collision", [box, obstacles], pairs, self.object_margin,
-            lambda k: [layout.object_segment(j, k)], obj.name,
-            key=("object_environment", tuple(obj.size)), params=self._obstacle_params(),
+            "object_environment_collision",
+            [box, obstacles],
+            pairs,
+            self.object_margin,
+            lambda k: [layout.object_segment(j, k)],
+            obj.name,
+            key=("object_environment", tuple(obj.size)),
+            params=self._obstacle_params(),
         )
 
     def object_pair_family(self, j1: int, j2: int) -> list[ResidualFamily]:
@@ -566,9 +607,14 @@ class _Builder:
         self._add_pair(pairs, b1, ("box", 0), b2, ("box", 0))
         layout = self.ctx.layout
         return self._family(
-            "object_object_collision", [b1, b2], pairs, self.object_margin,
-            lambda k: [layout.object_segment(j1, k), layout.object_segment(j2, k)], f"{o1.name}/{o2.name}",
-            key=("objects", tuple(o1.size), tuple(o2.size)), params={},
+            "object_object_collision",
+            [b1, b2],
+            pairs,
+            self.object_margin,
+            lambda k: [layout.object_segment(j1, k), layout.object_segment(j2, k)],
+            f"{o1.name}/{o2.name}",
+            key=("objects", tuple(o1.size), tuple(o2.size)),
+            params={},
         )
 
 

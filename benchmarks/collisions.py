@@ -1,0 +1,90 @@
+"""Cost of collision avoidance: per-iteration time and solve time, with and without.
+
+For each scene (chain_5 and the V-A scenes by default), in one process: build
+the problem with collisions on and off, compile, then time
+
+* ``linearize_ms``: one evaluation of residuals, Jacobians, J^T r and J^T J
+  (the bulk of a Gauss-Newton iteration), mean of 20;
+* ``cost_ms``: one cost evaluation (the line search), mean of 20;
+* ``solve_s``, ``iterations``, ``status``: a steady-state solve (after a
+  first solve that compiles), and ``per_iteration_ms`` = solve_s / iterations.
+
+Run by hand, not in CI: ``python benchmarks/collisions.py [SCENE ...]``.
+Writes ``benchmarks/collisions.json``.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import platform
+import sys
+import time
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+DEFAULT = ["scenes/paper/chain_5.yaml", "scenes/paper/wall.yaml", "scenes/paper/no_wall.yaml"]
+
+
+def measure(path: str, collisions: bool) -> dict:
+    import numpy as np
+
+    import dtamp
+    from dtamp._transcription import initial_guess
+
+    scene = dtamp.load_scene(ROOT / path)
+    scene = scene.replace(collision=dataclasses.replace(scene.collision, enabled=collisions))
+    problem = dtamp.build_problem(scene)
+    compile_s = problem.compile()
+    x = initial_guess(problem)
+    penalty = (scene.penalty.equality, scene.penalty.inequality)
+    start = time.perf_counter()
+    for _ in range(20):
+        problem.linearize(x, penalty)
+    linearize_ms = (time.perf_counter() - start) / 20 * 1000
+    start = time.perf_counter()
+    for _ in range(20):
+        problem.cost(x, penalty)
+    cost_ms = (time.perf_counter() - start) / 20 * 1000
+    dtamp.solve(scene, problem=problem)
+    result = dtamp.solve(scene, problem=problem)
+    report = result.report
+    return {
+        "scene": path,
+        "collisions": collisions,
+        "variables": problem.size,
+        "rows": problem.rows,
+        "hessian_nnz": problem.hessian_nnz,
+        "compile_s": round(compile_s, 2),
+        "linearize_ms": round(linearize_ms, 2),
+        "cost_ms": round(cost_ms, 2),
+        "solve_s": round(report.solve_s, 3),
+        "iterations": report.iterations,
+        "per_iteration_ms": round(1000 * report.solve_s / max(report.iterations, 1), 2),
+        "status": report.status,
+        "max_violation": float(max(report.max_violation.values(), default=0.0)),
+        "events": [e.describe() for e in result.events],
+        "finite": bool(np.isfinite(report.cost)),
+    }
+
+
+def main() -> None:
+    scenes = sys.argv[1:] or DEFAULT
+    rows = []
+    for path in scenes:
+        for collisions in (False, True):
+            row = measure(path, collisions)
+            rows.append(row)
+            print(
+                f"{path:32s} collisions {'on ' if collisions else 'off'} rows {row['rows']:6d} "
+                f"linearize {row['linearize_ms']:7.2f} ms  cost {row['cost_ms']:6.2f} ms  "
+                f"solve {row['solve_s']:6.2f} s  {row['iterations']:4d} it  {row['per_iteration_ms']:6.1f} ms/it  "
+                f"{row['status']}",
+                flush=True,
+            )
+    out = {"machine": platform.platform(), "python": sys.version.split()[0], "rows": rows}
+    (ROOT / "benchmarks" / "collisions.json").write_text(json.dumps(out, indent=1))
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,336 @@
+"""Collision primitives, fitted models, families and the mesh check."""
+
+from __future__ import annotations
+
+import dataclasses
+import shutil
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import dtamp
+from dtamp._collision import (
+    BOX_SMOOTHING,
+    box_box_distance,
+    box_halfspace_distance,
+    capsule_box_distance,
+    capsule_capsule_distance,
+    capsule_halfspace_distance,
+    point_box_distance,
+)
+from dtamp._collision_model import collision_model, fit_capsule
+from dtamp._robot import get_builtin_model
+from dtamp._rotations import rpy_to_matrix_np
+from dtamp._transcription import initial_guess
+from dtamp.check import check_collisions, check_result
+
+REPO = Path(__file__).resolve().parent.parent
+rng = np.random.default_rng(7)
+
+
+def _segment_points(a, b, count=4001):
+    t = np.linspace(0.0, 1.0, count)[:, None]
+    return a + t * (b - a)
+
+
+def _box_surface_points(rotation, center, half, per_side=60):
+    """Points on the six faces of a box."""
+    grid = np.linspace(-1.0, 1.0, per_side)
+    u, v = np.meshgrid(grid, grid)
+    faces = []
+    for axis in range(3):
+        for sign in (-1.0, 1.0):
+            local = np.zeros((u.size, 3))
+            others = [k for k in range(3) if k != axis]
+            local[:, axis] = sign
+            local[:, others[0]] = u.ravel()
+            local[:, others[1]] = v.ravel()
+            faces.append(local * half)
+    return np.concatenate(faces) @ rotation.T + center
+
+
+def _inside(points, rotation, center, half):
+    local = (points - center) @ rotation
+    return np.all(np.abs(local) <= half, axis=1)
+
+
+def _random_box():
+    return rpy_to_matrix_np(rng.normal(size=3)), rng.normal(scale=0.05, size=3), rng.uniform(0.05, 0.3, 3)
+
+
+def test_point_box_distance_matches_sampled_surface():
+    for _ in range(40):
+        rotation, center, half = _random_box()
+        surface = _box_surface_points(rotation, center, half)
+        p = center + rng.normal(scale=0.3, size=3)
+        nearest = np.min(np.linalg.norm(surface - p, axis=1))
+        reference = -nearest if _inside(p[None], rotation, center, half)[0] else nearest
+        value = float(point_box_distance(p, rotation, center, half))
+        assert value == pytest.approx(reference, abs=2.0 * float(np.max(half)) / 59 + 1e-9)
+
+
+def test_capsule_capsule_distance_matches_sampled_segments():
+    for n in range(60):
+        a1, b1, a2, b2 = rng.normal(scale=0.3, size=(4, 3))
+        if n % 4 == 0:
+            b2 = a2 + 0.7 * (b1 - a1)  # parallel axes
+        if n % 5 == 0:
+            b1 = a1.copy()  # a sphere
+        r1, r2 = rng.uniform(0.0, 0.3, 2)
+        p, q = _segment_points(a1, b1, 1501), _segment_points(a2, b2, 1501)
+        axis_gap = np.min(np.linalg.norm(p[:, None] - q[None], axis=-1))
+        value = float(capsule_capsule_distance(a1, b1, r1, a2, b2, r2))
+        # Sampling only overestimates the gap between the axes.
+        assert axis_gap - r1 - r2 - 1e-3 <= value <= axis_gap - r1 - r2 + 1e-9
+
+
+def test_capsule_box_distance_matches_sampled_axis_and_surface():
+    for _ in range(60):
+        rotation, center, half = _random_box()
+        a, b = center + rng.normal(scale=0.35, size=(2, 3))
+        radius = rng.uniform(0.0, 0.1)
+        axis = _segment_points(a, b)
+        local = (axis - center) @ rotation
+        q = np.abs(local) - half
+        deepest = np.min(np.linalg.norm(np.maximum(q, 0.0), axis=1) + np.minimum(q.max(axis=1), 0.0))
+        value = float(capsule_box_distance(a, b, radius, rotation, center, half))
+        assert value == pytest.approx(deepest - radius, abs=1e-4)
+        if not _inside(axis, rotation, center, half).any():
+            # Apart: the distance between sampled axis and sampled surface.
+            surface = _box_surface_points(rotation, center, half, per_side=40)
+            gap = np.min(np.linalg.norm(axis[::20, None] - surface[None], axis=-1))
+            assert value <= gap - radius + 1e-9
+            assert value >= gap - radius - 0.02
+
+
+def test_box_box_distance_is_a_tight_lower_bound():
+    for _ in range(30):
+        r1, c1, h1 = _random_box()
+        r2, c2, h2 = _random_box()
+        c2 = c2 + rng.normal(scale=0.4, size=3)
+        value = float(box_box_distance(r1, c1, h1, r2, c2, h2))
+        s1 = _box_surface_points(r1, c1, h1, per_side=30)
+        s2 = _box_surface_points(r2, c2, h2, per_side=30)
+        overlap = _inside(s1, r2, c2, h2).any() or _inside(s2, r1, c1, h1).any()
+        if overlap:
+            assert value < 0.0
+        else:
+            gap = np.min(np.linalg.norm(s1[::3, None] - s2[None, ::3], axis=-1))
+            assert value <= gap + 1e-9
+    # Face to face, aligned: the gap, and minus the overlap in penetration.
+    eye = np.eye(3)
+    half = np.array([0.1, 0.2, 0.3])
+    for gap in (0.05, 0.001, -0.02):
+        center = np.array([0.2 + gap, 0.05, -0.1])
+        value = float(box_box_distance(eye, np.zeros(3), half, eye, center, half))
+        assert value == pytest.approx(gap, abs=BOX_SMOOTHING * np.log(15.0))
+
+
+def test_half_space_distances_are_exact():
+    up = np.array([0.0, 0.0, 1.0])
+    rotation, center, half = _random_box()
+    corners = np.array([[x, y, z] for x in (-1, 1) for y in (-1, 1) for z in (-1, 1)]) * half @ rotation.T + center
+    assert float(box_halfspace_distance(rotation, center, half, up, 0.01)) == pytest.approx(corners[:, 2].min() - 0.01)
+    a, b = np.array([0.0, 0.0, 0.3]), np.array([0.1, 0.2, -0.05])
+    values = np.asarray(capsule_halfspace_distance(a, b, 0.02, up, 0.0))
+    np.testing.assert_allclose(values, [0.28, -0.07])
+
+
+def _fd_gradient(fn, x, eps=1e-6):
+    out = np.zeros_like(x)
+    for k in range(x.size):
+        step = np.zeros_like(x)
+        step[k] = eps
+        out[k] = (fn(x + step) - fn(x - step)) / (2 * eps)
+    return out
+
+
+@pytest.mark.parametrize("target", [0.002, -0.03])
+def test_distance_gradients_match_finite_differences(target):
+    """Near contact (2 mm apart) and in penetration (3 cm deep)."""
+    rotation, center, half = (
+        rpy_to_matrix_np(np.array([0.3, -0.2, 0.5])),
+        np.array([0.1, 0.0, 0.2]),
+        np.array([0.1, 0.15, 0.2]),
+    )
+    # Capsule against box: slide the capsule along the box normal to the target distance.
+    a0, b0 = np.array([0.5, -0.1, 0.25]), np.array([0.45, 0.2, 0.15])
+    # The axis itself 1.2 cm outside or 2 cm inside (on the surface the
+    # distance has a kink, where finite differences mean nothing).
+    radius = 0.01
+
+    def cb(v):
+        return float(capsule_box_distance(v[:3], v[3:6], radius, rotation, center, v[6:9]))
+
+    direction = center - 0.5 * (a0 + b0)
+    direction /= np.linalg.norm(direction)
+    x = np.concatenate([a0, b0, half])
+    for _ in range(60):  # move to the target distance (Newton on a line)
+        x[:6] += np.tile(direction, 2) * (cb(x) - target)
+    assert cb(x) == pytest.approx(target, abs=1e-6)
+    grad = np.asarray(jax.grad(lambda v: capsule_box_distance(v[:3], v[3:6], radius, rotation, center, v[6:9]))(x))
+    np.testing.assert_allclose(grad, _fd_gradient(cb, x), atol=1e-6)
+
+    # Capsule against capsule.
+    a2, b2 = np.array([0.0, 0.0, 0.0]), np.array([0.0, 0.3, 0.1])
+    v0 = np.concatenate([np.array([0.2, 0.1, 0.0]), np.array([0.25, 0.2, 0.3]), a2, b2])
+    gap = float(capsule_capsule_distance(v0[:3], v0[3:6], 0.0, v0[6:9], v0[9:12], 0.0))
+    r = 0.5 * (gap - target)
+
+    def cc(v):
+        return float(capsule_capsule_distance(v[:3], v[3:6], r, v[6:9], v[9:12], r))
+
+    grad = np.asarray(jax.grad(lambda v: capsule_capsule_distance(v[:3], v[3:6], r, v[6:9], v[9:12], r))(v0))
+    assert cc(v0) == pytest.approx(target, abs=1e-9)
+    np.testing.assert_allclose(grad, _fd_gradient(cc, v0), atol=1e-6)
+
+    # Box against box (smoothed maximum over the separating axes).
+    r2, h2 = rpy_to_matrix_np(np.array([0.1, 0.4, -0.3])), np.array([0.05, 0.1, 0.08])
+    c2 = center + np.array([0.0, 0.0, 1.0])
+
+    def bb(c):
+        return float(box_box_distance(rotation, center, half, r2, c, h2))
+
+    for _ in range(60):
+        c2 = c2 - np.array([0.0, 0.0, 1.0]) * (bb(c2) - target)
+    grad = np.asarray(jax.grad(lambda c: box_box_distance(rotation, center, half, r2, c, h2))(c2))
+    np.testing.assert_allclose(grad, _fd_gradient(bb, c2), atol=1e-5)
+
+
+def test_fitted_capsule_contains_every_point():
+    points = rng.normal(size=(400, 3)) * np.array([0.3, 0.05, 0.08]) + np.array([0.1, 0.2, 0.3])
+    a, b, radius = fit_capsule(points)
+    d = np.array([float(capsule_capsule_distance(p, p, 0.0, a, b, radius)) for p in points[::7]])
+    assert np.all(d <= 1e-9)
+    assert radius < 0.35  # much thinner than the long axis
+
+
+@pytest.mark.parametrize("name", ["ur5", "panda", "kinova", "kinova_mobile"])
+def test_collision_model_covers_the_collision_meshes(name):
+    """Every collision-mesh vertex of every link lies inside its fitted primitive."""
+    import trimesh
+    import yourdfpy
+
+    model = get_builtin_model(name)
+    cm = collision_model(model)
+    assert cm.self_pairs, "no self-collision pairs selected"
+    urdf = yourdfpy.URDF.load(str(model.urdf_path), load_meshes=False, build_collision_scene_graph=False)
+    for k, link in enumerate(cm.capsule_link):
+        if link == "dtamp_gripper":
+            continue
+        (a, b), radius = cm.capsule_in_link[k], cm.capsule_radius[k]
+        for element in urdf.link_map[link].collisions:
+            if element.geometry.mesh is None:
+                continue
+            from dtamp._robot import resolve_mesh_filename
+
+            path = resolve_mesh_filename(element.geometry.mesh.filename, model.urdf_path.parent)
+            vertices = np.asarray(trimesh.load(str(path), force="mesh").vertices)
+            origin = element.origin if element.origin is not None else np.eye(4)
+            vertices = vertices @ origin[:3, :3].T + origin[:3, 3]
+            ab = b - a
+            t = np.clip((vertices - a) @ ab / max(ab @ ab, 1e-18), 0.0, 1.0)
+            distance = np.linalg.norm(vertices - (a + t[:, None] * ab), axis=1)
+            assert distance.max() <= radius + 1e-9, link
+
+
+def test_collision_linearization_matches_finite_differences():
+    """The chain-rule Jacobians of the collision families equal finite differences."""
+    scene = dtamp.load_scene(REPO / "scenes" / "paper" / "wall.yaml")
+    problem = dtamp.build_problem(scene)
+    x = initial_guess(problem) + np.random.default_rng(3).normal(0.0, 0.05, problem.size)
+    seen = set()
+    for fam in problem.families:
+        if fam.linearize is None:
+            continue
+        seen.add(fam.name)
+        for k in np.random.default_rng(4).choice(fam.instances, size=2, replace=False):
+            local = jnp.asarray(x[fam.indices[k]])
+            params = jax.tree_util.tree_map(lambda a, k=k: jnp.asarray(a)[k], fam.params)
+            value, jac = jax.jit(fam.linearize)(local, params)
+            np.testing.assert_allclose(np.asarray(value), np.asarray(fam.residual(local, params)), atol=1e-12)
+            eps = 1e-6
+            steps = eps * jnp.eye(local.shape[0])
+            batched = jax.jit(jax.vmap(fam.residual, in_axes=(0, None)))
+            fd = (batched(local + steps, params) - batched(local - steps, params)).T / (2 * eps)
+            np.testing.assert_allclose(np.asarray(jac), np.asarray(fd), atol=1e-5, err_msg=fam.name)
+    assert {
+        "self_collision",
+        "environment_collision",
+        "robot_collision",
+        "object_collision",
+        "object_environment_collision",
+    } <= seen
+
+
+def test_hand_pairs_switch_off_while_holding():
+    scene = dtamp.load_scene(REPO / "scenes" / "paper" / "chain_2.yaml")
+    problem = dtamp.build_problem(scene)
+    fam = next(f for f in problem.families if f.name == "object_collision" and f.linearize.__self__.switch_weights == 3)
+    spec = fam.linearize.__self__
+    local = jnp.asarray(initial_guess(problem)[fam.indices[0]])
+    params = jax.tree_util.tree_map(lambda a: jnp.asarray(a)[0], fam.params)
+    width = spec.switch_weights
+    held = local.at[-width:].set(jnp.array([0.0, 0.6, 0.0]))
+    free = local.at[-width:].set(0.0)
+    switched = spec.pairs.switched
+    assert switched.any() and not switched.all()
+    v_held, v_free = np.asarray(fam.residual(held, params)), np.asarray(fam.residual(free, params))
+    np.testing.assert_allclose(v_held[switched], 0.0, atol=1e-15)
+    np.testing.assert_allclose(v_held[~switched], v_free[~switched])
+    assert np.all(v_free[switched] != 0.0)
+    # Below a weight of 1/4 the hand's constraint is whole.
+    low = local.at[-width:].set(0.2)
+    np.testing.assert_allclose(np.asarray(fam.residual(low, params)), v_free)
+
+
+def test_mobile_base_joints_are_ordinary_joints(tmp_path):
+    scene = dtamp.load_scene(REPO / "scenes" / "paper" / "no_wall.yaml")
+    kinova = next(r for r in scene.robots if r.name == "kinova")
+    assert kinova.model.joint_names[:3] == ("base_x", "base_y", "base_yaw")
+    assert kinova.model.joint_types[:3] == ("prismatic", "prismatic", "revolute")
+    assert collision_model(kinova.model).box_link == ("platform",)
+    kinova.model.write_urdf(tmp_path / "kinova.urdf", kinova.mount.matrix(), "dtamp_ee")
+    import yourdfpy
+
+    urdf = yourdfpy.URDF.load(str(tmp_path / "kinova.urdf"), load_meshes=False, build_collision_scene_graph=False)
+    assert urdf.joint_map["base_x"].type == "prismatic"
+    # Moving the base joint moves the end effector by as much, in the mount frame.
+    q = dict(zip(kinova.model.joint_names, kinova.rest, strict=True))
+    urdf.update_cfg(q)
+    before = urdf.get_transform("dtamp_ee", "world")[:3, 3]
+    urdf.update_cfg({**q, "base_x": 0.3})
+    after = urdf.get_transform("dtamp_ee", "world")[:3, 3]
+    np.testing.assert_allclose(after - before, kinova.mount.rotation @ np.array([0.3, 0.0, 0.0]), atol=1e-9)
+
+
+def test_check_finds_penetration_when_collisions_are_off(tmp_path):
+    """The mesh check can fail: without collision avoidance the block passes through the box."""
+    scene = dtamp.load_scene(REPO / "scenes" / "obstacle.yaml")
+    scene = scene.replace(collision=dataclasses.replace(scene.collision, enabled=False))
+    result = dtamp.solve(scene)
+    assert result.report.converged
+    result.save(tmp_path)
+    worst, failures = check_collisions(tmp_path)
+    assert worst > 0.02
+    assert any("box" in f.subject and "block" in f.subject for f in failures)
+    report = check_result(tmp_path)
+    assert not report.ok and report.worst["collision"] == pytest.approx(worst)
+
+
+def test_chain_3_with_collisions_passes_the_mesh_check(tmp_path):
+    scene = dtamp.load_scene(REPO / "scenes" / "paper" / "chain_3.yaml")
+    assert scene.collision.enabled
+    result = dtamp.solve(scene)
+    assert result.report.converged
+    result.save(tmp_path)
+    report = check_result(tmp_path)
+    assert report.ok, report.describe()
+    assert report.worst["collision"] <= 5e-3
+    # The check needs only the folder: a copy elsewhere gives the same verdict.
+    copy = tmp_path.parent / "copy"
+    shutil.copytree(tmp_path, copy)
+    assert check_result(copy).ok
