@@ -11,7 +11,10 @@ For every scene, three measurements, each in a fresh Python process:
   rendering).
 
 Run by hand, not in CI: ``python benchmarks/table1.py`` (add ``--quick`` for a
-single steady-state repetition). Writes ``benchmarks/table1.json``.
+single steady-state repetition). Writes ``benchmarks/table1.json``. The paper's
+Table I is measured with collision avoidance off (it concerns the task and
+motion transcription); ``--collisions`` keeps it on and writes
+``benchmarks/table1_collisions.json``.
 """
 
 from __future__ import annotations
@@ -36,6 +39,10 @@ def worker(arms: int, repeats: int) -> dict:
     import dtamp
 
     scene = dtamp.load_scene(ROOT / "scenes" / "paper" / f"chain_{arms}.yaml")
+    if os.environ.get("DTAMP_BENCH_COLLISIONS") == "off":
+        import dataclasses
+
+        scene = scene.replace(collision=dataclasses.replace(scene.collision, enabled=False))
     problem = dtamp.build_problem(scene)
     result = dtamp.solve(scene, problem=problem)
     first = time.time() - start
@@ -60,8 +67,14 @@ def worker(arms: int, repeats: int) -> dict:
     }
 
 
-def run_process(arms: int, repeats: int, cache: str) -> dict:
-    env = dict(os.environ, DTAMP_CACHE_DIR=cache, OPENBLAS_NUM_THREADS="1", DTAMP_BENCH_START=repr(time.time()))
+def run_process(arms: int, repeats: int, cache: str, collisions: bool = True) -> dict:
+    env = dict(
+        os.environ,
+        DTAMP_CACHE_DIR=cache,
+        OPENBLAS_NUM_THREADS="1",
+        DTAMP_BENCH_START=repr(time.time()),
+        DTAMP_BENCH_COLLISIONS="on" if collisions else "off",
+    )
     proc = subprocess.run(
         [sys.executable, __file__, "--worker", str(arms), "--repeats", str(repeats)],
         env=env,
@@ -78,7 +91,10 @@ def main() -> None:
     parser.add_argument("--repeats", type=int, default=4)
     parser.add_argument("--quick", action="store_true", help="one steady-state repetition")
     parser.add_argument("--arms", type=int, nargs="*", default=[1, 2, 3, 4, 5])
-    parser.add_argument("--out", default=str(ROOT / "benchmarks" / "table1.json"))
+    parser.add_argument("--out", default=None, help="default: benchmarks/table1.json (table1_collisions.json with)")
+    parser.add_argument(
+        "--collisions", action="store_true", help="keep collision avoidance on (the scenes' default); off otherwise"
+    )
     args = parser.parse_args()
     if args.worker:
         print(json.dumps(worker(args.worker, args.repeats)))
@@ -87,8 +103,8 @@ def main() -> None:
     rows = []
     for arms in args.arms:
         with tempfile.TemporaryDirectory() as cache:
-            cold = run_process(arms, 0, cache)
-            warm = run_process(arms, repeats, cache)
+            cold = run_process(arms, 0, cache, args.collisions)
+            warm = run_process(arms, repeats, cache, args.collisions)
         row = {
             **warm,
             "first_run_s": cold["process_s"],
@@ -124,8 +140,10 @@ def main() -> None:
         f"{platform.python_version()}",
         "date": time.strftime("%Y-%m-%d"),
         "repeats": repeats,
+        "collisions": args.collisions,
     }
-    Path(args.out).write_text(json.dumps({"meta": meta, "rows": rows, "markdown": table}, indent=1) + "\n")
+    out = args.out or str(ROOT / "benchmarks" / ("table1_collisions.json" if args.collisions else "table1.json"))
+    Path(out).write_text(json.dumps({"meta": meta, "rows": rows, "markdown": table}, indent=1) + "\n")
 
 
 if __name__ == "__main__":

@@ -107,6 +107,47 @@ CASES = [
         "solver.max_iteration",
         "did you mean 'max_iterations'",
     ),
+    (
+        "start inside an obstacle",
+        _set(["obstacles"], [{"name": "crate", "size": [0.3, 0.3, 0.3], "pose": {"position": [-0.45, 0.45, 0.15]}}]),
+        "objects[0].start.position",
+        "inside obstacle 'crate'",
+    ),
+    (
+        "goal inside an obstacle",
+        _set(["obstacles"], [{"name": "post", "size": [0.1, 0.1, 1.0], "pose": {"position": [1.65, 0.45, 0.5]}}]),
+        "objects[0].goal.position",
+        "inside obstacle 'post'",
+    ),
+    (
+        "robot inside a wall",
+        _set(["obstacles"], [{"name": "wall", "size": [0.2, 2.0, 2.0], "pose": {"position": [1.2, 0.0, 1.0]}}]),
+        "robots[1].mount",
+        "inside obstacle 'wall'",
+    ),
+    (
+        "obstacle size <= 0",
+        _set(["obstacles"], [{"name": "w", "size": [0.2, 0.0, 1.0], "pose": {"position": [0.6, -0.8, 0.5]}}]),
+        "obstacles[0].size[1]",
+        "must be > 0",
+    ),
+    (
+        "tilted support",
+        _set(
+            ["obstacles"],
+            [
+                {
+                    "name": "t",
+                    "size": [0.2, 0.2, 0.2],
+                    "pose": {"position": [0.6, -0.8, 0.5], "rpy": [0.3, 0, 0]},
+                    "support": True,
+                }
+            ],
+        ),
+        "obstacles[0].pose",
+        "upright",
+    ),
+    ("collision samples < 2", _set(["collision"], {"samples_per_segment": 1}), "collision.samples_per_segment", ">= 2"),
 ]
 
 

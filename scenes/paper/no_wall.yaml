@@ -19,3 +19,6 @@ objects:
     goal: {position: [1.3, 0.6, 0.03], rpy: [1.5707963267948966, 0.0, 0.0]}
 solver:
   object_init: hold_then_goal
+  # Conservative first steps: with collisions, undamped early Gauss-Newton
+  # steps throw the weights into a poor local minimum.
+  initial_damping: 100.0

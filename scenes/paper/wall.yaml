@@ -25,3 +25,6 @@ obstacles:
     pose: {position: [1.0, 0.0, 0.25], rpy: [0.0, 0.0, 0.0]}
 solver:
   object_init: hold_then_goal
+  # Conservative first steps: with collisions, undamped early Gauss-Newton
+  # steps throw the weights into a poor local minimum.
+  initial_damping: 100.0
