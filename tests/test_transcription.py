@@ -42,6 +42,9 @@ def _table_scene():
             {"name": "table", "height": 0.4, "center": [0.5, 0.3], "extent": [0.4, 0.3]},
         ],
         "objective": {"object_acceleration": 0.1},
+        # Collision families included, at 3 samples per segment to keep the
+        # dense reference Jacobian of the assembly test small.
+        "collision": {"samples_per_segment": 3},
     }
     return dtamp.parse_scene(doc, file="table.yaml")
 
@@ -61,14 +64,11 @@ def test_every_family_jacobian_matches_finite_differences(table_problem):
         for k in rng.choice(fam.instances, size=min(3, fam.instances), replace=False):
             local = jnp.asarray(x[fam.indices[k]])
             params = jax.tree_util.tree_map(lambda a, k=k: jnp.asarray(a)[k], fam.params)
-            jac = np.asarray(jax.jacrev(fam.residual)(local, params))
+            jac = np.asarray(jax.jit(jax.jacrev(fam.residual))(local, params))
             eps = 1e-6
-            cols = []
-            for c in range(local.shape[0]):
-                plus = np.asarray(fam.residual(local.at[c].add(eps), params))
-                minus = np.asarray(fam.residual(local.at[c].add(-eps), params))
-                cols.append((plus - minus) / (2 * eps))
-            fd = np.stack(cols, axis=1)
+            steps = eps * jnp.eye(local.shape[0])
+            batched = jax.jit(jax.vmap(fam.residual, in_axes=(0, None)))
+            fd = np.asarray((batched(local + steps, params) - batched(local - steps, params)).T / (2 * eps))
             np.testing.assert_allclose(jac, fd, atol=2e-6, rtol=1e-5, err_msg=fam.name)
     expected = {
         "position",

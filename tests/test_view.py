@@ -48,14 +48,14 @@ def _hue(color) -> float:
 
 
 def _matches(pixels: np.ndarray, color) -> np.ndarray:
-    """Pixels [..., 3] shaded from ``color``: same hue (+-0.05), saturated, not dark."""
+    """Pixels [..., 3] shaded from ``color``: same hue (+-0.05), saturated (the replay renders pale), not dark."""
     rgb = pixels.reshape(-1, 3).astype(float) / 255.0
     mx, mn = rgb.max(axis=1), rgb.min(axis=1)
     sat = np.where(mx > 0, (mx - mn) / np.maximum(mx, 1e-9), 0.0)
     hues = np.array([colorsys.rgb_to_hsv(*p)[0] for p in rgb])
     dh = np.abs(hues - _hue(color))
     dh = np.minimum(dh, 1.0 - dh)
-    return ((dh < 0.05) & (sat > 0.3) & (mx > 0.25)).reshape(pixels.shape[:-1])
+    return ((dh < 0.05) & (sat > 0.18) & (mx > 0.25)).reshape(pixels.shape[:-1])
 
 
 class Camera:
