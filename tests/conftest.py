@@ -33,3 +33,14 @@ def solved(tmp_path_factory):
         return cache[name]
 
     return get
+
+
+def finite_difference_jacobian(residual, local, params, eps: float = 1e-6):
+    """Central differences of ``residual(local, params)`` in every component of ``local`` (one batched call)."""
+    import jax
+    import jax.numpy as jnp
+    import numpy as np
+
+    steps = eps * jnp.eye(local.shape[0])
+    batched = jax.jit(jax.vmap(residual, in_axes=(0, None)))
+    return np.asarray((batched(local + steps, params) - batched(local - steps, params)).T / (2 * eps))

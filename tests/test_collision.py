@@ -27,6 +27,8 @@ from dtamp._rotations import rpy_to_matrix_np
 from dtamp._transcription import initial_guess
 from dtamp.check import check_collisions, check_result
 
+from .conftest import finite_difference_jacobian
+
 REPO = Path(__file__).resolve().parent.parent
 rng = np.random.default_rng(7)
 
@@ -252,11 +254,8 @@ def test_collision_linearization_matches_finite_differences():
             params = jax.tree_util.tree_map(lambda a, k=k: jnp.asarray(a)[k], fam.params)
             value, jac = jax.jit(fam.linearize)(local, params)
             np.testing.assert_allclose(np.asarray(value), np.asarray(fam.residual(local, params)), atol=1e-12)
-            eps = 1e-6
-            steps = eps * jnp.eye(local.shape[0])
-            batched = jax.jit(jax.vmap(fam.residual, in_axes=(0, None)))
-            fd = (batched(local + steps, params) - batched(local - steps, params)).T / (2 * eps)
-            np.testing.assert_allclose(np.asarray(jac), np.asarray(fd), atol=1e-5, err_msg=fam.name)
+            fd = finite_difference_jacobian(fam.residual, local, params)
+            np.testing.assert_allclose(np.asarray(jac), fd, atol=1e-5, err_msg=fam.name)
     assert {
         "self_collision",
         "environment_collision",

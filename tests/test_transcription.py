@@ -7,7 +7,7 @@ import scipy.sparse
 import dtamp
 from dtamp._transcription import initial_guess
 
-from .conftest import SCENES
+from .conftest import SCENES, finite_difference_jacobian
 
 TABLE_I = {1: 305, 2: 436, 3: 567, 4: 698, 5: 829}
 
@@ -65,10 +65,7 @@ def test_every_family_jacobian_matches_finite_differences(table_problem):
             local = jnp.asarray(x[fam.indices[k]])
             params = jax.tree_util.tree_map(lambda a, k=k: jnp.asarray(a)[k], fam.params)
             jac = np.asarray(jax.jit(jax.jacrev(fam.residual))(local, params))
-            eps = 1e-6
-            steps = eps * jnp.eye(local.shape[0])
-            batched = jax.jit(jax.vmap(fam.residual, in_axes=(0, None)))
-            fd = np.asarray((batched(local + steps, params) - batched(local - steps, params)).T / (2 * eps))
+            fd = finite_difference_jacobian(fam.residual, local, params)
             np.testing.assert_allclose(jac, fd, atol=2e-6, rtol=1e-5, err_msg=fam.name)
     expected = {
         "position",
