@@ -15,6 +15,7 @@ def _unreachable_scene(tmp_path):
     doc = yaml.safe_load((SCENES / "paper" / "chain_1.yaml").read_text())
     doc["objects"][0]["goal"]["position"] = [3.0, 0.45, 0.03]  # 3 m from the only arm
     doc.setdefault("solver", {})["max_iterations"] = 60
+    doc["collision"] = {"enabled": False}  # not what is tested; saves compiling and solving time
     path = tmp_path / "unreachable.yaml"
     path.write_text(yaml.safe_dump(doc))
     return path, doc
@@ -53,7 +54,11 @@ def test_unsolvable_scene_fails_honestly(tmp_path):
 EARLIER = '{"earlier": true}\n'
 
 
-def _interrupt_solve(tmp_path, scene: str, wait_for: str, **env_extra):
+#: The failure tests are about the solver's and the CLI's behaviour, not collisions.
+NO_COLLISIONS = ("--set", "collision.enabled=false")
+
+
+def _interrupt_solve(tmp_path, scene: str, wait_for: str, *options: str, **env_extra):
     """Start `dtamp solve SCENE --force` over an earlier result, send SIGINT once stderr shows
     ``wait_for``; returns the output folder, the exit code and the rest of stderr."""
     out = tmp_path / "out"
@@ -61,6 +66,7 @@ def _interrupt_solve(tmp_path, scene: str, wait_for: str, **env_extra):
     (out / "result.json").write_text(EARLIER)
     env = dict(os.environ, PYTHONUNBUFFERED="1", **env_extra)
     command = [sys.executable, "-m", "dtamp.cli", "solve", str(SCENES / "paper" / scene), "--out", str(out), "--force"]
+    command += options
     proc = subprocess.Popen(command, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env)
     assert proc.stderr is not None
     for line in proc.stderr:
@@ -72,7 +78,7 @@ def _interrupt_solve(tmp_path, scene: str, wait_for: str, **env_extra):
 
 
 def test_sigint_keeps_earlier_result_and_writes_interrupted_iterate(tmp_path):
-    out, code, rest = _interrupt_solve(tmp_path, "chain_5.yaml", wait_for="iter")  # once it is iterating
+    out, code, rest = _interrupt_solve(tmp_path, "chain_5.yaml", "iter", *NO_COLLISIONS)  # once it is iterating
     assert code == 130, rest
     assert (out / "result.json").read_text() == EARLIER  # untouched
     data = json.loads((out / "interrupted" / "result.json").read_text())
@@ -83,7 +89,14 @@ def test_sigint_keeps_earlier_result_and_writes_interrupted_iterate(tmp_path):
 def test_time_limit_ends_the_solve_with_the_best_iterate(tmp_path):
     out = tmp_path / "out"
     proc = _dtamp(
-        "solve", str(SCENES / "paper" / "chain_3.yaml"), "--out", str(out), "--time-limit", "0.05", timeout=600
+        "solve",
+        str(SCENES / "paper" / "chain_3.yaml"),
+        "--out",
+        str(out),
+        "--time-limit",
+        "0.05",
+        *NO_COLLISIONS,
+        timeout=600,
     )
     assert proc.returncode == 1
     data = json.loads((out / "result.json").read_text())
@@ -123,7 +136,9 @@ def test_two_processes_write_the_same_result(tmp_path):
     outputs = []
     for name in ("a", "b"):
         out = tmp_path / name
-        proc = _dtamp("solve", str(SCENES / "paper" / "chain_1.yaml"), "--out", str(out), "-q", timeout=600)
+        proc = _dtamp(
+            "solve", str(SCENES / "paper" / "chain_1.yaml"), "--out", str(out), "-q", *NO_COLLISIONS, timeout=600
+        )
         assert proc.returncode == 0, proc.stderr
         data = json.loads((out / "result.json").read_text())
         for key in ("compile_s", "solve_s"):
@@ -135,7 +150,7 @@ def test_two_processes_write_the_same_result(tmp_path):
 def test_sigint_while_compiling_exits_promptly_with_the_initial_iterate(tmp_path):
     """Ctrl-C during a cold JIT compilation: the initial iterate is written, nothing earlier is lost."""
     out, code, rest = _interrupt_solve(
-        tmp_path, "chain_3.yaml", wait_for="compiling", DTAMP_CACHE_DIR=str(tmp_path / "cold-cache")
+        tmp_path, "chain_3.yaml", "compiling", DTAMP_CACHE_DIR=str(tmp_path / "cold-cache")
     )
     assert code == 130, rest
     assert "interrupted before the first iteration" in rest

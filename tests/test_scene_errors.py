@@ -148,6 +148,9 @@ CASES = [
         "upright",
     ),
     ("collision samples < 2", _set(["collision"], {"samples_per_segment": 1}), "collision.samples_per_segment", ">= 2"),
+    ("weight rate lower >= 0", _set(["weight_rate"], {"upper": 0.5, "lower": 0.1}), "weight_rate.lower", "must be < 0"),
+    ("weight rate upper missing", _set(["weight_rate"], {"lower": -0.5}), "weight_rate.upper", "missing required"),
+    ("unknown object_init", _set(["solver"], {"object_init": "random"}), "solver.object_init", "'windows'"),
 ]
 
 
@@ -175,3 +178,33 @@ def test_not_yaml_and_missing_file(tmp_path, capsys):
     assert "not valid YAML" in capsys.readouterr().err
     assert main(["solve", str(tmp_path / "missing.yaml")]) == 2
     assert "cannot read" in capsys.readouterr().err
+
+
+@pytest.mark.parametrize(
+    "override,field,reason",
+    [
+        ("objective.joint_velocity", "--set objective.joint_velocity", "expected KEY=VALUE"),
+        ("robots[7].rest=[0]", "--set robots[7].rest", "has no item [7]"),
+        ("horizon.x=1", "--set horizon.x", "is not a mapping"),
+        ("objective.joint_velocity=-1", "objective.joint_velocity", "must be >= 0"),
+    ],
+)
+def test_bad_overrides_name_the_option(override, field, reason, capsys):
+    path = SCENES / "paper" / "chain_2.yaml"
+    with pytest.raises(dtamp.SceneError) as info:
+        dtamp.load_scene(path, overrides=[override])
+    assert info.value.field == field and reason in info.value.reason
+    assert main(["solve", str(path), "--set", override]) == 2
+    err = capsys.readouterr().err
+    assert field in err and reason in err and "Traceback" not in err
+
+
+def test_override_changes_only_the_named_field():
+    path = SCENES / "paper" / "chain_2.yaml"
+    base = dtamp.load_scene(path)
+    changed = dtamp.load_scene(
+        path, overrides=["objective.object_acceleration=0.5", "robots[1].mount.position=[1.3, 0, 0]"]
+    )
+    assert changed.objective.object_acceleration == 0.5 and base.objective.object_acceleration == 0.0
+    assert changed.robots[1].mount.position.tolist() == [1.3, 0.0, 0.0]
+    assert changed.objective.joint_velocity == base.objective.joint_velocity

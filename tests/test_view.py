@@ -131,7 +131,10 @@ def _check_picture(image: np.ndarray, camera: Camera, robots, corners) -> dict[s
 
 
 def _shoot(browser: Browser, url: str, folder: Path, robots, corners, position, look_at, name: str):
-    """Load ``url`` and screenshot until the block is drawn (or a minute passes); returns the fractions."""
+    """Load ``url`` and screenshot until the block and every robot are drawn (or 90 s pass); returns the fractions.
+
+    Meshes load one by one: under load the block can be drawn seconds before the robots.
+    """
     browser.goto(url)
     browser.wait_for("!!document.querySelector('canvas')")
     camera = Camera(position, look_at, browser.canvas_rect())
@@ -140,7 +143,8 @@ def _shoot(browser: Browser, url: str, folder: Path, robots, corners, position, 
         time.sleep(1.0)
         image = browser.screenshot(folder / f"{name}.png")
         fractions = _check_picture(image, camera, robots, corners)
-        if fractions["block"] > 0.15 or time.monotonic() > deadline:
+        drawn = fractions["block"] > 0.15 and all(v > 0.3 for k, v in fractions.items() if k.startswith("robot"))
+        if drawn or time.monotonic() > deadline:
             return image, fractions
 
 

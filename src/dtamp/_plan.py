@@ -249,6 +249,10 @@ class Result:
                 "start": matrix_to_pose_np(obj.start.matrix()).tolist(),
                 "goal": matrix_to_pose_np(obj.goal.matrix()).tolist(),
                 "pose": self.object_trajectory(j, times).tolist(),
+                # The spline and the resting weights themselves (warm starts, exact resampling).
+                "node_pose": self.x[layout.pose[j]].tolist(),
+                "node_pose_rate": self.x[layout.pose_rate[j]].tolist(),
+                "segment_rest": self.x[layout.rest[j]].tolist(),
             }
             for j, obj in enumerate(scene.objects)
         ]

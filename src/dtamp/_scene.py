@@ -7,10 +7,12 @@ The format is documented in ``docs/scene-format.md``.
 
 from __future__ import annotations
 
+import copy
 import dataclasses
 import difflib
 import math
-from collections.abc import Collection
+import re
+from collections.abc import Collection, Sequence
 from importlib import resources
 from pathlib import Path
 from typing import Any
@@ -29,6 +31,7 @@ __all__ = [
     "SceneError",
     "SolverSettings",
     "SurfaceSpec",
+    "WeightRateLimits",
     "demo_scene_path",
     "load_scene",
     "parse_scene",
@@ -140,6 +143,19 @@ class CollisionSettings:
 
 
 @dataclasses.dataclass(frozen=True)
+class WeightRateLimits:
+    """Bounds on dw_ij/dt (experiment V-E), per second.
+
+    The weights are piecewise constant, so the rate between two segments is
+    their difference divided by the segment duration; with ``upper = 0.5``
+    and 1 s segments a pick-up takes two steps, 0 -> 0.5 -> 1.
+    """
+
+    upper: float
+    lower: float
+
+
+@dataclasses.dataclass(frozen=True)
 class ObjectiveWeights:
     """beta1..beta3 of the paper's objective, plus optional object terms."""
 
@@ -175,10 +191,10 @@ class SolverSettings:
     violation_tolerance: float = 1e-3
     cost_tolerance: float = 1e-3
     initial_damping: float = 1e-4
-    # Initial w_ij; negative means 1 / (number of robots), so that each
-    # object's weights sum to one (the paper's 0.5 for two robots).
+    # Initial w_ij; negative means 1 / max(robots, objects), so that each
+    # object's weights sum to at most one and no robot is over capacity.
     initial_weight: float = -1.0
-    object_init: str = "linear"  # or "hold_then_goal"
+    object_init: str = "linear"  # or "windows" (Fig. 6), "hold_then_goal" (V-A)
     fix_robot_start: bool = True
     # Reject scenes whose start or goal poses no robot can reach (a quick
     # upper bound on each arm's reach, see RobotModel.reach).
@@ -206,6 +222,8 @@ class Scene:
     solver: SolverSettings
     obstacles: tuple[ObstacleSpec, ...] = ()
     collision: CollisionSettings = CollisionSettings()
+    #: None: the weights may switch within one segment.
+    weight_rate: WeightRateLimits | None = None
 
     @property
     def segments(self) -> int:
@@ -433,8 +451,8 @@ def _read_dataclass(reader: _Reader, node: Any, field: str, cls: type) -> Any:
         else:
             values[key] = reader.string(value, sub)
     result = cls(**values)
-    if cls is SolverSettings and result.object_init not in ("hold_then_goal", "linear"):
-        raise reader.fail(_join(field, "object_init"), "must be 'hold_then_goal' or 'linear'")
+    if cls is SolverSettings and result.object_init not in ("hold_then_goal", "linear", "windows"):
+        raise reader.fail(_join(field, "object_init"), "must be 'linear', 'windows' or 'hold_then_goal'")
     if cls is CollisionSettings and result.samples_per_segment < 2:
         raise reader.fail(_join(field, "samples_per_segment"), "must be >= 2 (both ends of every segment)")
     if cls is SolverSettings and result.initial_weight > 1.0:
@@ -462,7 +480,17 @@ _TOP_KEYS = {
     "objective",
     "penalty",
     "solver",
+    "weight_rate",
 }
+
+
+def _read_weight_rate(reader: _Reader, node: Any) -> WeightRateLimits:
+    node = reader.mapping(node, "weight_rate", {"upper", "lower"}, {"upper", "lower"})
+    upper = reader.number(node["upper"], "weight_rate.upper", positive=True)
+    lower = reader.number(node["lower"], "weight_rate.lower")
+    if lower >= 0:
+        raise reader.fail("weight_rate.lower", f"must be < 0 (weights must be able to fall), got {lower:g}")
+    return WeightRateLimits(upper=upper, lower=lower)
 
 
 def _read_obstacle(reader: _Reader, node: Any, field: str) -> ObstacleSpec:
@@ -536,6 +564,7 @@ def parse_scene(document: Any, file: str = "<string>", base_dir: Path | None = N
         solver=_read_dataclass(reader, doc.get("solver", {}), "solver", SolverSettings),
         obstacles=tuple(obstacles),
         collision=_read_dataclass(reader, doc.get("collision", {}), "collision", CollisionSettings),
+        weight_rate=_read_weight_rate(reader, doc["weight_rate"]) if "weight_rate" in doc else None,
     )
     _check_resting_poses(reader, scene)
     _check_obstacles(reader, scene)
@@ -631,14 +660,18 @@ def _check_reachability(reader: _Reader, scene: Scene) -> None:
                 )
 
 
-def load_scene(path: str | Path) -> Scene:
+def load_scene(path: str | Path, overrides: Sequence[str] = ()) -> Scene:
     """Load and validate a scene file.
 
     Args:
         path: A YAML scene file.
+        overrides: ``KEY=VALUE`` changes applied to the document before
+            validation: a dotted field path (list items as ``robots[0]``) and
+            a YAML value, e.g. ``objective.object_acceleration=0.01``.
 
     Raises:
-        SceneError: The file is missing, not YAML, or invalid.
+        SceneError: The file is missing, not YAML, or invalid (an override
+            that cannot be applied is reported as field ``--set KEY``).
     """
     path = Path(path)
     file = str(path)
@@ -652,7 +685,49 @@ def load_scene(path: str | Path) -> Scene:
         mark = getattr(exc, "problem_mark", None)
         where = f" at line {mark.line + 1}, column {mark.column + 1}" if mark else ""
         raise SceneError(file, "", f"not valid YAML{where}: {getattr(exc, 'problem', exc)}") from None
+    for override in overrides:
+        document = _apply_override(document, override, file)
     return parse_scene(document, file=file, base_dir=path.resolve().parent)
+
+
+_PATH_PART = re.compile(r"^([A-Za-z_][A-Za-z0-9_]*)((?:\[\d+\])*)$")
+
+
+def _apply_override(document: Any, override: str, file: str) -> Any:
+    """``document`` with ``KEY=VALUE`` applied (a copy; the document is not changed)."""
+    key, sep, text = override.partition("=")
+    key = key.strip()
+    field = f"--set {key}" if key else "--set"
+    if not sep or not key:
+        raise SceneError(file, field, f"expected KEY=VALUE, got {override!r}")
+    try:
+        value = yaml.safe_load(text)
+    except yaml.YAMLError as exc:
+        raise SceneError(file, field, f"VALUE is not valid YAML: {getattr(exc, 'problem', exc)}") from None
+    steps: list[str | int] = []
+    for part in key.split("."):
+        match = _PATH_PART.match(part)
+        if match is None:
+            raise SceneError(file, field, f"cannot read the path part {part!r} (use name or name[index])")
+        steps.append(match.group(1))
+        steps.extend(int(k) for k in re.findall(r"\[(\d+)\]", match.group(2)))
+    root = copy.deepcopy(document) if document is not None else {}
+    node = root
+    for depth, step in enumerate(steps):
+        last = depth == len(steps) - 1
+        where = "".join(f"[{s}]" if isinstance(s, int) else f".{s}" for s in steps[:depth]).lstrip(".") or "the top"
+        if isinstance(step, int):
+            if not isinstance(node, list) or step >= len(node):
+                raise SceneError(file, field, f"{where} has no item [{step}]")
+        elif not isinstance(node, dict):
+            raise SceneError(file, field, f"{where} is not a mapping")
+        if last:
+            node[step] = value  # type: ignore[index]
+        else:
+            if isinstance(step, str) and step not in node:
+                node[step] = {}
+            node = node[step]  # type: ignore[index]
+    return root
 
 
 def demo_scene_path() -> Path:

@@ -485,14 +485,17 @@ def build_problem(scene: Scene, extra_terms: Sequence[TermBuilder] = ()) -> Prob
 
 
 def initial_guess(problem: Problem) -> np.ndarray:
-    """Initialization of section V: robots at rest, weights 1/M, objects per setting.
+    """Initialization of section V: robots at rest, weights 1/max(M, P), objects per setting.
 
-    The weights start at ``solver.initial_weight``, by default 1/M for M
-    robots (the paper's 0.5 for two), so that each object's weights sum to one.
+    The weights start at ``solver.initial_weight``, by default 1/max(M, P)
+    for M robots and P objects (the paper's 0.5 for two robots), so that no
+    object's weights sum to more than one and no robot starts over capacity.
 
     ``hold_then_goal`` keeps each object at its start pose on every node but
     the last, which is at the goal (experiment V-A); ``linear`` interpolates
-    position and rotation vector from start to goal.
+    position and rotation vector from start to goal; ``windows`` does so for
+    object j only inside the j-th of P equal, non-overlapping time windows
+    (the schedule heuristic of Fig. 6, experiment V-B).
     """
     scene, layout = problem.scene, problem.layout
     x = np.zeros(layout.size)
@@ -504,12 +507,22 @@ def initial_guess(problem: Problem) -> np.ndarray:
         goal_rv = _closest_rotvec(matrix_to_rotvec_np(obj.goal.rotation), start_rv)
         start = np.concatenate([obj.start.position, start_rv])
         goal = np.concatenate([obj.goal.position, goal_rv])
-        if scene.solver.object_init == "linear":
-            alpha = np.linspace(0.0, 1.0, nodes)[:, None]
+        if scene.solver.object_init in ("linear", "windows"):
+            # ``windows`` (Fig. 6): object j moves only inside the j-th of P
+            # consecutive, non-overlapping windows of nodes; ``linear``: one
+            # window spanning the whole horizon.
+            first, last = 0, nodes - 1
+            if scene.solver.object_init == "windows":
+                # The windows share out segments 1..N-1: the robots start at
+                # rest, so nothing can move during the first segment.
+                count, span = len(scene.objects), scene.segments - 1
+                first, last = 1 + int(j * span / count), 1 + int((j + 1) * span / count)
+            alpha = np.clip((np.arange(nodes) - first) / max(last - first, 1), 0.0, 1.0)[:, None]
             poses = (1 - alpha) * start + alpha * goal
-            x[layout.pose_rate[j]] = np.broadcast_to((goal - start) / scene.horizon, (nodes, 6))
-            x[layout.pose_rate[j][0]] = 0.0
-            x[layout.pose_rate[j][-1]] = 0.0
+            duration = (last - first) * scene.horizon / scene.segments
+            rates = np.zeros((nodes, 6))
+            rates[first + 1 : last] = (goal - start) / duration
+            x[layout.pose_rate[j]] = rates
         else:
             poses = np.broadcast_to(start, (nodes, 6)).copy()
             poses[-1] = goal
@@ -519,7 +532,7 @@ def initial_guess(problem: Problem) -> np.ndarray:
         rest[d if d is not None else 0] = 1.0
         x[layout.rest[j]] = rest
     weight = scene.solver.initial_weight
-    x[layout.weight] = weight if weight >= 0 else 1.0 / len(scene.robots)
+    x[layout.weight] = weight if weight >= 0 else 1.0 / max(len(scene.robots), len(scene.objects))
     # Grasp angle: approach the object from above at its start pose.
     from dtamp.terms.grasp import top_down_theta
 

@@ -71,20 +71,27 @@ def _describe_scene(scene, problem) -> str:
     return "\n".join(lines)
 
 
-def _load(path: str):
+def _load(path: str, overrides=()):
     from dtamp._scene import SceneError, load_scene
 
     try:
-        return load_scene(path), None
+        return load_scene(path, overrides=overrides), None
     except SceneError as exc:
         return None, str(exc)
 
 
 def _run_solve(
-    scene, out: Path | None, quiet: bool, time_limit: float | None, force: bool, view_port: int | None = None
+    scene,
+    out: Path | None,
+    quiet: bool,
+    time_limit: float | None,
+    force: bool,
+    view_port: int | None = None,
+    warm_start: Path | None = None,
 ) -> int:
     from dtamp._api import solve
     from dtamp._transcription import build_problem
+    from dtamp._warmstart import WarmStartError, load_warm_start
 
     if out is not None and out.exists() and any(out.iterdir()) and not force:
         return _error(f"{out} exists and is not empty; pass --force to overwrite it")
@@ -120,12 +127,18 @@ def _run_solve(
         nonlocal live
         try:
             state["problem"] = build_problem(scene)
+            initial = None
+            if warm_start is not None:
+                initial, taken = load_warm_start(state["problem"], warm_start)
+                print(f"warm start from {warm_start}: {', '.join(taken)}", file=sys.stderr)
             progress = _Progress(quiet)
             if view_port is not None:
                 live = _LiveView(scene, state["problem"], view_port)
                 progress = live.wrap(progress)
             print(f"variables: {state['problem'].size}; compiling (cached after the first run)", file=sys.stderr)
-            state["result"] = solve(scene, problem=state["problem"], progress=progress, should_stop=should_stop)
+            state["result"] = solve(
+                scene, problem=state["problem"], initial=initial, progress=progress, should_stop=should_stop
+            )
         except BaseException as exc:  # noqa: BLE001 - re-raised in the main thread
             state["error"] = exc
 
@@ -144,6 +157,8 @@ def _run_solve(
     if "error" in state:
         if live is not None:
             live.close()
+        if isinstance(state["error"], WarmStartError):
+            return _error(str(state["error"]))
         raise state["error"]
     result = state["result"]
     print(result.summary(), file=sys.stderr)
@@ -335,7 +350,7 @@ def _interrupted_before_iterating(scene, problem, target: Path | None) -> int:
 
 
 def cmd_solve(args: argparse.Namespace) -> int:
-    scene, error = _load(args.scene)
+    scene, error = _load(args.scene, args.set or ())
     if error:
         return _error(error)
     return _run_solve(
@@ -345,6 +360,7 @@ def cmd_solve(args: argparse.Namespace) -> int:
         args.time_limit,
         args.force,
         view_port=args.port if args.view else None,
+        warm_start=Path(args.warm_start) if args.warm_start else None,
     )
 
 
@@ -528,6 +544,19 @@ def build_parser() -> argparse.ArgumentParser:
     )
     solve.add_argument(
         "--port", type=_port, default=8080, help="viewer port for --view (default 8080, or the next free)"
+    )
+    solve.add_argument(
+        "--warm-start",
+        metavar="DIR",
+        help="start from the solution in DIR/result.json (robots and objects matched by name) instead of "
+        "the default initialization, e.g. to continue with a changed objective",
+    )
+    solve.add_argument(
+        "--set",
+        action="append",
+        metavar="KEY=VALUE",
+        help="override a scene field before validation, e.g. --set objective.object_acceleration=0.01 "
+        "or --set 'robots[0].rest=[0, -1, 1, 0, 0, 0]' (VALUE is YAML; repeatable)",
     )
     solve.set_defaults(func=cmd_solve)
 

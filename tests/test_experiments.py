@@ -1,0 +1,144 @@
+"""The experiments of section V beyond the chains: outcome asserted from result.json and the plan."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+
+import dtamp
+from dtamp.check import check_result
+from dtamp.cli import main
+
+from .conftest import SCENES
+
+
+def _load(folder):
+    return json.loads((folder / "result.json").read_text())
+
+
+def _speed(data, obj: int) -> tuple[np.ndarray, np.ndarray]:
+    t = np.array(data["t"])
+    position = np.array(data["objects"][obj]["pose"])[:, :3]
+    return t, np.linalg.norm(np.gradient(position, t, axis=0), axis=1)
+
+
+def test_weight_rate_limits_slow_the_handover(solved):
+    """V-E: |dw/dt| <= 1/2 per second and the block still whenever its weights sum to less than one."""
+    result, folder = solved("slow_handover")
+    assert result.converged
+    data = _load(folder)
+    h = data["horizon"] / (data["nodes"] - 1)
+    segment_weights = np.array([data["segment_weights"][k] for k in ("ur5_1/block", "ur5_2/block")])
+    rates = np.diff(segment_weights, axis=1) / h
+    assert rates.max() <= 0.5 + 2e-3 and rates.min() >= -0.5 - 2e-3
+    # Without the limit the weights jump 0 -> 1 in one segment; here every switch takes two.
+    assert np.abs(np.diff(segment_weights, axis=1)).max() < 0.6
+    total = segment_weights.sum(axis=0)
+    partial = np.flatnonzero(total < 0.99)
+    assert partial.size >= 1
+    t, speed = _speed(data, 0)
+    position = np.array(data["objects"][0]["pose"])[:, :3]
+    for k in partial:
+        inside = (t >= k * h) & (t <= (k + 1) * h)
+        moved = np.linalg.norm(position[inside] - position[inside][0], axis=1).max()
+        assert moved < 5e-3, (k, moved)
+    kinds = [(e.type, e.robot or e.source) for e in result.events]
+    assert kinds[0] == ("pick", "ur5_1") and ("handover", "ur5_1") in kinds and kinds[-1] == ("place", "ur5_2")
+    report = check_result(folder)
+    assert report.ok, report.describe()
+
+
+def test_warm_start_continues_with_object_accelerations(solved, tmp_path, capsys):
+    """Fig. 4: solve, then continue from result.json with f_a(p_j) added to the objective."""
+    first, folder = solved("two_blocks")
+    assert first.converged
+    assert check_result(folder).ok
+    # One robot, two blocks: it never holds both at once.
+    weights = np.array([_load(folder)["weights"][f"ur5/block_{k}"] for k in (1, 2)])
+    assert (weights.min(axis=0) < 0.05).all()
+    out = tmp_path / "fa"
+    code = main(
+        [
+            "solve",
+            str(SCENES / "paper" / "two_blocks.yaml"),
+            "--warm-start",
+            str(folder),
+            "--set",
+            "objective.object_acceleration=1.0",
+            "--out",
+            str(out),
+            "-q",
+        ]
+    )
+    err = capsys.readouterr().err
+    assert code == 0, err
+    assert "warm start from" in err and "robot ur5" in err and "object block_2" in err
+    second = _load(out)
+    assert second["converged"] and check_result(out).ok
+    # Continuing from a converged solution takes far fewer iterations than the first solve.
+    assert second["solver"]["iterations"] < first.report.iterations
+    # The new term does its work: both blocks accelerate less than in the first solution.
+    for k in (0, 1):
+        before = _acceleration_integral(_load(folder), k)
+        after = _acceleration_integral(second, k)
+        assert after < 0.95 * before, (k, before, after)
+
+
+def _acceleration_integral(data, obj: int) -> float:
+    t = np.array(data["t"])
+    position = np.array(data["objects"][obj]["pose"])[:, :3]
+    acceleration = np.gradient(np.gradient(position, t, axis=0), t, axis=0)
+    return float(np.trapezoid((acceleration**2).sum(axis=1), t))
+
+
+def test_warm_start_resamples_to_other_node_counts(solved):
+    """A result with N = 10 seeds a scene with N = 19: the splines are resampled exactly."""
+    from dtamp._warmstart import load_warm_start
+
+    result, folder = solved("two_blocks")
+    finer = dtamp.load_scene(SCENES / "paper" / "two_blocks.yaml", overrides=["nodes=19"])
+    problem = dtamp.build_problem(finer)
+    x, taken = load_warm_start(problem, folder)
+    assert taken == ["robot ur5", "object block_1", "object block_2"]
+    times = np.linspace(0.0, finer.horizon, 37)
+    seeded = dtamp.Result(finer, problem, x, result.report)
+    for robot in range(len(finer.robots)):
+        np.testing.assert_allclose(
+            seeded.joint_trajectory(robot, times[::2])[0], result.joint_trajectory(robot, times[::2])[0], atol=1e-9
+        )
+    coarse_w = result.weights_at(times[1::2])
+    np.testing.assert_allclose(seeded.weights_at(times[1::2]), coarse_w, atol=1e-12)
+
+
+@pytest.mark.parametrize(
+    "setup,field,reason",
+    [
+        (lambda d: None, "result.json", "no such file"),
+        (lambda d: (d / "result.json").write_text("{not json"), "result.json", "not a readable JSON file"),
+        (lambda d: (d / "result.json").write_text('{"schema": "other"}'), "schema", "not a dtamp result file"),
+    ],
+)
+def test_bad_warm_start_is_a_clear_error(setup, field, reason, tmp_path, capsys):
+    folder = tmp_path / "seed"
+    folder.mkdir()
+    setup(folder)
+    out = tmp_path / "out"
+    code = main(["solve", str(SCENES / "paper" / "chain_1.yaml"), "--warm-start", str(folder), "--out", str(out)])
+    err = capsys.readouterr().err
+    assert code == 2, err
+    assert field in err and reason in err and "Traceback" not in err
+    assert not (out / "result.json").exists()
+
+
+def test_warm_start_rejects_a_robot_with_other_joints(solved, tmp_path, capsys):
+    _, folder = solved("two_blocks")
+    data = _load(folder)
+    data["robots"][0]["node_q"] = [row[:5] for row in data["robots"][0]["node_q"]]
+    seed = tmp_path / "seed"
+    seed.mkdir()
+    (seed / "result.json").write_text(json.dumps(data))
+    code = main(["solve", str(SCENES / "paper" / "two_blocks.yaml"), "--warm-start", str(seed), "-q"])
+    err = capsys.readouterr().err
+    assert code == 2 and "robots[0].node_q" in err and "has 5 joints there, 6 in the scene" in err
