@@ -142,3 +142,29 @@ def test_warm_start_rejects_a_robot_with_other_joints(solved, tmp_path, capsys):
     code = main(["solve", str(SCENES / "paper" / "two_blocks.yaml"), "--warm-start", str(seed), "-q"])
     err = capsys.readouterr().err
     assert code == 2 and "robots[0].node_q" in err and "has 5 joints there, 6 in the scene" in err
+
+
+def test_grasp_orientations_turn_the_block_over(solved):
+    """V-D: the face that is up at the start is down at the end; gamma is in result.json and sums to one."""
+    result, folder = solved("reorient")
+    assert result.converged
+    data = _load(folder)
+    from dtamp.resultfile import pose_to_matrix
+
+    pose = data["objects"][0]["pose"]
+    start, end = pose_to_matrix(pose[0])[:3, :3], pose_to_matrix(pose[-1])[:3, :3]
+    up_face = int(np.argmax(np.abs(start.T @ np.array([0.0, 0.0, 1.0]))))
+    sign = np.sign((start.T @ np.array([0.0, 0.0, 1.0]))[up_face])
+    assert (end @ (sign * np.eye(3)[up_face]))[2] < -0.99  # the same face now points down
+    gammas = data["grasp_orientation_weights"]
+    assert set(gammas) == {"ur5_1/block", "ur5_2/block"}
+    for key, per_orientation in gammas.items():
+        assert len(per_orientation) == 4
+        total = np.sum([np.asarray(v) for v in per_orientation.values()], axis=0)
+        np.testing.assert_allclose(total, 1.0, atol=2e-3, err_msg=key)
+        assert len(data["grasps"][key]["orientations"]) == 4
+    # Both robots carry the block (a half turn needs a regrasp or a handover).
+    carriers = {e.robot or e.target for e in result.events if e.type in ("pick", "handover")}
+    assert carriers == {"ur5_1", "ur5_2"}
+    report = check_result(folder)
+    assert report.ok, report.describe()

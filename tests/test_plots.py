@@ -88,7 +88,7 @@ def test_grasp_orientation_weights_when_present(solved, tmp_path):
     assert plot_grasp_weights(plan, tmp_path / "none.png") is None
     k = len(plan.t)
     ramp = np.linspace(0.0, 1.0, k)
-    plan.data["grasp_weights"] = {"ur5_1/block": {"top": ramp.tolist(), "side": (1 - ramp).tolist()}}
+    plan.data["grasp_orientation_weights"] = {"ur5_1/block": {"top": ramp.tolist(), "side": (1 - ramp).tolist()}}
     path = plot_grasp_weights(plan, tmp_path / "grasp_weights.png")
     assert path is not None
     image = _image(path)

@@ -26,7 +26,7 @@ from dtamp._rotations import matrix_to_pose_np, rotvec_to_matrix
 from dtamp._scene import Scene
 from dtamp._solver import SolveReport
 from dtamp._transcription import Problem
-from dtamp.terms.grasp import grasp_in_object_np
+from dtamp.terms.grasp import grasp_in_object_np, orientation_angles
 
 __all__ = ["Event", "Result", "extract_events", "write_json_atomic"]
 
@@ -187,11 +187,17 @@ class Result:
             out[k, :3, :3], out[k, :3, 3] = spec.model.forward_kinematics_frame(values, mount, xp=np)
         return out
 
+    def _segment_of(self, times: np.ndarray) -> np.ndarray:
+        h = self.scene.horizon / self.scene.segments
+        return np.clip(np.floor(times / h + 1e-9).astype(int), 0, self.scene.segments - 1)
+
     def weights_at(self, times: np.ndarray) -> np.ndarray:
         """w_ij at ``times`` [robots, objects, K] (right-continuous, last segment at T)."""
-        h = self.scene.horizon / self.scene.segments
-        seg = np.clip(np.floor(times / h + 1e-9).astype(int), 0, self.scene.segments - 1)
-        return self.segment_weights[:, :, seg]
+        return self.segment_weights[:, :, self._segment_of(times)]
+
+    def orientation_weights_at(self, times: np.ndarray) -> np.ndarray:
+        """gamma_ijk at ``times`` [robots, objects, K, orientations]; empty last axis without V-D."""
+        return self.x[self.problem.layout.orientation][:, :, self._segment_of(times)]
 
     def timeline(self) -> str:
         """The plan as text, one event per line."""
@@ -257,7 +263,9 @@ class Result:
             for j, obj in enumerate(scene.objects)
         ]
         weights_k = self.weights_at(times)
-        weights, grasps = {}, {}
+        gamma_k = self.orientation_weights_at(times)
+        angles = orientation_angles(gamma_k.shape[-1])
+        weights, grasps, orientation_weights = {}, {}, {}
         for i, robot in enumerate(scene.robots):
             for j, obj in enumerate(scene.objects):
                 key = f"{robot.name}/{obj.name}"
@@ -265,6 +273,15 @@ class Result:
                 delta, theta = float(self.x[layout.delta[i, j]]), float(self.x[layout.theta[i, j]])
                 object_in_ee = np.linalg.inv(grasp_in_object_np(delta, theta, obj))
                 grasps[key] = {"delta": delta, "theta": theta, "object_in_ee": matrix_to_pose_np(object_in_ee).tolist()}
+                if gamma_k.shape[-1]:
+                    # One grasp per orientation k (theta + angle_k); gamma says which is in use when.
+                    grasps[key]["orientations"] = [
+                        matrix_to_pose_np(np.linalg.inv(grasp_in_object_np(delta, theta + a, obj))).tolist()
+                        for a in angles
+                    ]
+                    orientation_weights[key] = {
+                        f"{np.degrees(a):.0f} deg": gamma_k[i, j, :, k].tolist() for k, a in enumerate(angles)
+                    }
         rep = self.report
         return {
             "schema": SCHEMA,
@@ -300,6 +317,7 @@ class Result:
                 for j, o in enumerate(scene.objects)
             },
             "grasps": grasps,
+            "grasp_orientation_weights": orientation_weights,
             "events": [e.to_dict() for e in self.events],
             "converged": rep.converged,
             "valid": rep.converged,

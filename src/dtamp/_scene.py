@@ -224,6 +224,9 @@ class Scene:
     collision: CollisionSettings = CollisionSettings()
     #: None: the weights may switch within one segment.
     weight_rate: WeightRateLimits | None = None
+    #: K grasp orientations about the long axis, theta + k * 2 pi / K, chosen
+    #: per segment by the weights gamma_ijk (V-D); 1: the single grasp theta.
+    grasp_orientations: int = 1
 
     @property
     def segments(self) -> int:
@@ -481,6 +484,7 @@ _TOP_KEYS = {
     "penalty",
     "solver",
     "weight_rate",
+    "grasp_orientations",
 }
 
 
@@ -565,6 +569,7 @@ def parse_scene(document: Any, file: str = "<string>", base_dir: Path | None = N
         obstacles=tuple(obstacles),
         collision=_read_dataclass(reader, doc.get("collision", {}), "collision", CollisionSettings),
         weight_rate=_read_weight_rate(reader, doc["weight_rate"]) if "weight_rate" in doc else None,
+        grasp_orientations=reader.integer(doc.get("grasp_orientations", 1), "grasp_orientations", minimum=1),
     )
     _check_resting_poses(reader, scene)
     _check_obstacles(reader, scene)
@@ -721,12 +726,13 @@ def _apply_override(document: Any, override: str, file: str) -> Any:
                 raise SceneError(file, field, f"{where} has no item [{step}]")
         elif not isinstance(node, dict):
             raise SceneError(file, field, f"{where} is not a mapping")
+        container: Any = node
         if last:
-            node[step] = value  # type: ignore[index]
+            container[step] = value
         else:
-            if isinstance(step, str) and step not in node:
-                node[step] = {}
-            node = node[step]  # type: ignore[index]
+            if isinstance(step, str) and step not in container:
+                container[step] = {}
+            node = container[step]
     return root
 
 

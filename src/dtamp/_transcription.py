@@ -132,6 +132,9 @@ class Layout:
         self.weight = take(m, p, n_seg)
         self.delta = take(m, p)
         self.theta = take(m, p)
+        # gamma_ijk per segment (V-D); empty unless the scene has K > 1.
+        orientations = scene.grasp_orientations if scene.grasp_orientations > 1 else 0
+        self.orientation = take(m, p, n_seg, orientations)
         self.size = counter
 
     def robot_segment(self, robot: int, segment: int) -> np.ndarray:
@@ -538,6 +541,8 @@ def initial_guess(problem: Problem) -> np.ndarray:
 
     for j, obj in enumerate(scene.objects):
         x[layout.theta[:, j]] = top_down_theta(obj)
+    if layout.orientation.size:
+        x[layout.orientation] = 1.0 / layout.orientation.shape[-1]
     return x
 
 

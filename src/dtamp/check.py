@@ -181,9 +181,16 @@ def check_result(directory: str | Path, collisions: bool = True) -> CheckReport:
             weights = np.asarray(data["weights"][key])
             held = weights >= HOLD_THRESHOLD
             held_any |= held
-            object_in_ee = _pose_matrix(np.asarray(data["grasps"][key]["object_in_ee"]))
+            grasp = data["grasps"][key]
+            candidates = [_pose_matrix(np.asarray(grasp["object_in_ee"]))]
+            choice = np.zeros(len(times), dtype=int)
+            gammas = (data.get("grasp_orientation_weights") or {}).get(key)
+            if gammas and grasp.get("orientations"):
+                # V-D: the grasp in use is the orientation with the largest gamma.
+                candidates = [_pose_matrix(np.asarray(o)) for o in grasp["orientations"]]
+                choice = np.argmax(np.array([gammas[label] for label in gammas]), axis=0)
             for k in np.flatnonzero(held):
-                carried = ee_world[robot["name"]][k] @ object_in_ee
+                carried = ee_world[robot["name"]][k] @ candidates[choice[k]]
                 record("attached", key, times[k], _corner_distance(carried, poses[k], corners), POSE_TOLERANCE)
         rest_anchor: np.ndarray | None = None
         for k in range(len(times)):

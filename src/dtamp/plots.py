@@ -1,8 +1,8 @@
 """Plots of a written plan (``dtamp plot DIR``), rendered headless with matplotlib (Agg).
 
 * ``weights.png``: the association weights ``w_ij(t)`` per object, events marked;
-* ``grasp_weights.png``: grasp-orientation weights, only when result.json has
-  ``grasp_weights`` (see ``docs/viewer-and-export.md``);
+* ``grasp_weights.png``: grasp-orientation weights gamma (Fig. 11 style), only
+  when result.json has ``grasp_orientation_weights`` (see ``docs/result-format.md``);
 * ``objective.png``: objective and largest constraint violation per iteration;
 * ``filmstrip.png``: the scene at the start and at each event, the robots
   drawn with their URDF visual meshes.
@@ -78,8 +78,8 @@ def plot_weights(plan: PlanFile, path: Path) -> Path:
 
 
 def plot_grasp_weights(plan: PlanFile, path: Path) -> Path | None:
-    """``grasp_weights.png`` when result.json has ``grasp_weights`` (pair key -> label -> K values)."""
-    raw = plan.data.get("grasp_weights")
+    """``grasp_weights.png`` when result.json has ``grasp_orientation_weights`` (pair key -> label -> K values)."""
+    raw = plan.data.get("grasp_orientation_weights")
     if not isinstance(raw, dict) or not raw:
         return None
     plt = _pyplot()

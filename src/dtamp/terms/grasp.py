@@ -61,6 +61,11 @@ def grasp_in_object(delta: jax.Array, theta: jax.Array, axes: jax.Array, xp: Any
     return axis_rotation(long_axis, theta, xp) @ axes, delta * long_axis
 
 
+def orientation_angles(count: int) -> np.ndarray:
+    """Offsets added to theta for the K grasp orientations (V-D): k * 2 pi / K."""
+    return 2.0 * np.pi * np.arange(max(count, 1)) / max(count, 1)
+
+
 def grasp_in_object_np(delta: float, theta: float, obj: ObjectSpec) -> np.ndarray:
     """4x4 end-effector pose in the object frame (for writing results)."""
     rot, pos = grasp_in_object(np.asarray(delta), np.asarray(theta), grasp_frame_axes(obj), xp=np)  # pyright: ignore[reportArgumentType]
@@ -77,18 +82,30 @@ def build(ctx: TranscriptionContext) -> list[ResidualFamily]:
 
 def _position_families(ctx: TranscriptionContext) -> list[ResidualFamily]:
     scene, layout, h = ctx.scene, ctx.layout, ctx.segment_duration
+    orientations = layout.orientation.shape[-1]
+    angles = orientation_angles(orientations)
     families = []
     for group in ctx.groups:
         model, dof = group.model, group.dof
         mounts = ctx.mounts(group)
+        base = 4 * dof + 24  # weight, delta, theta, then the K gammas
 
-        def residual(local, p, model=model, dof=dof):
+        def residual(local, p, model=model, dof=dof, base=base):
             q, _, _ = spline_point(local[: 4 * dof], dof, p["s"], h)
             pose, _, _ = spline_point(local[4 * dof : 4 * dof + 24], 6, p["s"], h)
-            weight, delta, theta = local[-3], local[-2], local[-1]
-            ee = model.forward_kinematics_frame(q, p["mount"])
-            target = compose(object_frame(pose), grasp_in_object(delta, theta, p["axes"]))
-            return weight * (pose_features(ee) - pose_features(target))
+            weight, delta, theta = local[base], local[base + 1], local[base + 2]
+            ee = pose_features(model.forward_kinematics_frame(q, p["mount"]))
+            if not orientations:
+                target = compose(object_frame(pose), grasp_in_object(delta, theta, p["axes"]))
+                return weight * (ee - pose_features(target))
+            # V-D: gamma_k w (f - g_k) = 0 for every orientation k.
+            gamma = local[base + 3 :]
+
+            def for_orientation(share, angle):
+                target = compose(object_frame(pose), grasp_in_object(delta, theta + angle, p["axes"]))
+                return share * weight * (ee - pose_features(target))
+
+            return jax.vmap(for_orientation)(gamma, jnp.asarray(angles)).reshape(-1)
 
         indices, params, subjects, times = [], {"s": [], "mount": [], "axes": []}, [], []
         for g, i in enumerate(group.robots):
@@ -102,6 +119,7 @@ def _position_families(ctx: TranscriptionContext) -> list[ResidualFamily]:
                                     layout.robot_segment(i, k),
                                     layout.object_segment(j, k),
                                     [layout.weight[i, j, k], layout.delta[i, j], layout.theta[i, j]],
+                                    layout.orientation[i, j, k],
                                 ]
                             )
                         )
@@ -119,6 +137,7 @@ def _position_families(ctx: TranscriptionContext) -> list[ResidualFamily]:
                 params={key: np.array(v) for key, v in params.items()},
                 subjects=tuple(subjects),
                 times=np.array(times),
+                key=f"orientations={orientations}",
             )
         )
     return families
@@ -129,7 +148,9 @@ def _velocity_family(ctx: TranscriptionContext) -> ResidualFamily:
     groups = ctx.groups
     # Local layout: object segment (24), then per group, per robot:
     # robot segment (4n), weight, delta, theta.
-    group_sizes = tuple((len(g.robots), 4 * g.dof + 3) for g in groups)
+    orientations = layout.orientation.shape[-1]
+    angles = orientation_angles(orientations)
+    group_sizes = tuple((len(g.robots), 4 * g.dof + 3 + orientations) for g in groups)
 
     def residual(local, p):
         pose, pose_rate, _ = spline_point(local[:24], 6, p["s"], h)
@@ -143,10 +164,19 @@ def _velocity_family(ctx: TranscriptionContext) -> ResidualFamily:
 
             def robot_rate(row, mount, dof=dof, model=model):
                 q, qd, _ = spline_point(row[: 4 * dof], dof, p["s"], h)
-                weight, delta, theta = row[-3], row[-2], row[-1]
-                object_in_ee = invert(grasp_in_object(delta, theta, p["axes"]))
-                _, rate = feature_rate(lambda v: compose(model.forward_kinematics_frame(v, mount), object_in_ee), q, qd)
-                return weight * rate
+                base = 4 * dof
+                weight, delta, theta = row[base], row[base + 1], row[base + 2]
+
+                def carried_rate(angle):
+                    object_in_ee = invert(grasp_in_object(delta, theta + angle, p["axes"]))
+                    fk = model.forward_kinematics_frame
+                    return feature_rate(lambda v: compose(fk(v, mount), object_in_ee), q, qd)[1]
+
+                if not orientations:
+                    return weight * carried_rate(0.0)
+                # The object moves with the grasp orientations in the proportions gamma_k.
+                rates = jax.vmap(carried_rate)(jnp.asarray(angles))
+                return weight * (row[base + 3 :] @ rates)
 
             carried = carried + jnp.sum(jax.vmap(robot_rate)(block, mounts), axis=0)
         return object_rate - carried
@@ -163,6 +193,7 @@ def _velocity_family(ctx: TranscriptionContext) -> ResidualFamily:
                     for i in group.robots:
                         parts.append(layout.robot_segment(i, k))
                         parts.append([layout.weight[i, j, k], layout.delta[i, j], layout.theta[i, j]])
+                        parts.append(layout.orientation[i, j, k])
                 indices.append(np.concatenate(parts))
                 params["s"].append(s)
                 params["axes"].append(axes)
@@ -182,4 +213,5 @@ def _velocity_family(ctx: TranscriptionContext) -> ResidualFamily:
         },
         subjects=tuple(subjects),
         times=np.array(times),
+        key=f"orientations={orientations}",
     )
