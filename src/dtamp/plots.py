@@ -88,7 +88,7 @@ def plot_grasp_weights(plan: PlanFile, path: Path) -> Path | None:
         len(keys), 1, figsize=(WEIGHTS_WIDTH, WEIGHTS_ROW * len(keys) + 0.5), dpi=DPI, squeeze=False
     )
     for ax, key in zip(axes[:, 0], keys, strict=True):
-        for c, (label, values) in enumerate(sorted(raw[key].items())):
+        for c, (label, values) in enumerate(raw[key].items()):  # in the file's order (0, 90, 180, 270 deg)
             ax.plot(plan.t, np.asarray(values, dtype=float), color=MPL_COLORS[c % len(MPL_COLORS)], lw=2, label=label)
         ax.set_xlim(0.0, plan.horizon)
         ax.set_ylim(-0.08, 1.1)
