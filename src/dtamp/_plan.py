@@ -61,7 +61,12 @@ class Event:
         """One timeline line."""
         if self.type == "handover":
             return f"t = {self.t:6.2f} s  handover  {self.object}: {self.source} -> {self.target}"
-        return f"t = {self.t:6.2f} s  {self.type:<8}  {self.object} by {self.robot}"
+        where = ""
+        if self.type == "pick" and self.source:
+            where = f" (out of {self.source})"
+        elif self.type == "place" and self.target:
+            where = f" (into {self.target})"
+        return f"t = {self.t:6.2f} s  {self.type:<8}  {self.object} by {self.robot}{where}"
 
 
 def extract_events(
@@ -93,6 +98,65 @@ def extract_events(
             events.append(Event("place", horizon, objects[j], robot=robots[holder]))
     events.sort(key=lambda e: (e.t, e.object))
     return events
+
+
+def drawer_events(
+    events: list[Event],
+    handle_weights: np.ndarray,
+    travel: np.ndarray,
+    horizon: float,
+    actuators: list[str],
+    drawers: list[str],
+    threshold: float = HOLD_THRESHOLD,
+) -> list[Event]:
+    """Events with the drawers (V-C) read as such.
+
+    A drawer is a robot to the solver; in the plan, taking an object from a
+    drawer is a ``pick`` (``source`` the drawer), giving it to one a
+    ``place`` (``target`` the drawer); a drawer holding its contents at the
+    start or the end is no event. Each stretch of segments in which a robot
+    holds a handle (weight >= 1/2) is an ``open`` (or ``close``) event of
+    that drawer (``object``) by the robot, at the stretch's start, when the
+    travel grew (shrank) during it.
+
+    Args:
+        events: From :func:`extract_events` (drawers among the robots).
+        handle_weights: [actuators, drawers, segments].
+        travel: [drawers, N] drawer travel at the nodes.
+    """
+    names = set(drawers)
+    out: list[Event] = []
+    for e in events:
+        if e.type == "pick" and e.robot in names:
+            continue  # in the drawer from the start
+        if e.type == "place" and e.robot in names:
+            continue  # left in the drawer at the end
+        if e.type == "handover" and e.source in names:
+            out.append(Event("pick", e.t, e.object, robot=e.target, source=e.source))
+        elif e.type == "handover" and e.target in names:
+            out.append(Event("place", e.t, e.object, robot=e.source, target=e.target))
+        else:
+            out.append(e)
+    segments = handle_weights.shape[2]
+    h = horizon / segments
+    for i, actuator in enumerate(actuators):
+        for d, drawer in enumerate(drawers):
+            held = handle_weights[i, d] >= threshold
+            k = 0
+            while k < segments:
+                if not held[k]:
+                    k += 1
+                    continue
+                end = k
+                while end + 1 < segments and held[end + 1]:
+                    end += 1
+                change = travel[d, end + 1] - travel[d, k]
+                if abs(change) > 1e-3:
+                    kind = "open" if change > 0 else "close"
+                    out.append(Event(kind, k * h, drawer, robot=actuator))
+                k = end + 1
+    out.sort(key=lambda e: (e.t, e.object))
+    return out
 
 
 def _json_safe(value: Any) -> Any:
@@ -146,6 +210,15 @@ class Result:
             [r.name for r in scene.robots],
             [o.name for o in scene.objects],
         )
+        if scene.drawers:
+            self.events = drawer_events(
+                self.events,
+                self.x[layout.handle_weight],
+                np.stack([self.x[layout.joint[d.robot]][:, 0] for d in scene.drawers]),
+                scene.horizon,
+                [r.name for r in scene.robots[: layout.actuators]],
+                [d.name for d in scene.drawers],
+            )
 
     @property
     def converged(self) -> bool:
@@ -318,6 +391,12 @@ class Result:
             },
             "grasps": grasps,
             "grasp_orientation_weights": orientation_weights,
+            "drawers": [self._drawer_entry(d) for d in scene.drawers],
+            "handle_weights": {
+                f"{scene.robots[i].name}/{d.name}": self.x[layout.handle_weight[i, n]][self._segment_of(times)].tolist()
+                for i in range(layout.actuators)
+                for n, d in enumerate(scene.drawers)
+            },
             "events": [e.to_dict() for e in self.events],
             "converged": rep.converged,
             "valid": rep.converged,
@@ -340,6 +419,19 @@ class Result:
             },
             "violations": [] if rep.converged or not violations else self.problem.violation_details(self.x)[:50],
             "variables": {"x": self.x.tolist()},
+        }
+
+    def _drawer_entry(self, drawer) -> dict[str, Any]:
+        """A drawer in result.json: its robot, travel, and the handle in the robot's end-effector frame."""
+        robot = self.scene.robots[drawer.robot]
+        hold = robot.model.ee_offset  # tray -> end effector; the tray moves with the handle
+        return {
+            "name": drawer.name,
+            "robot": robot.name,
+            "travel": drawer.travel,
+            "size": drawer.size.tolist(),
+            "pose": matrix_to_pose_np(drawer.pose.matrix()).tolist(),
+            "handle_in_ee": matrix_to_pose_np(np.linalg.inv(hold) @ drawer.handle).tolist(),
         }
 
     def save(self, out_dir: str | Path, violations: bool = True) -> Path:

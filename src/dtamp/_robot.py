@@ -159,6 +159,9 @@ class RobotModel:
             self.joint_origins.round(12).tobytes(),
             self.joint_axes.round(12).tobytes(),
             self.tail.round(12).tobytes(),
+            # Grouped robots share one set of limit parameters too.
+            self.lower.round(12).tobytes(),
+            self.upper.round(12).tobytes(),
         )
 
     def forward_kinematics(self, q: Float[Array, " n"], mount: Float[Array, "4 4"]) -> Float[Array, "4 4"]:

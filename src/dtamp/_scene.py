@@ -24,6 +24,7 @@ from dtamp._robot import RobotModel, RobotModelError, builtin_robot_models, load
 from dtamp._rotations import quat_to_matrix_np, rpy_to_matrix_np
 
 __all__ = [
+    "DrawerSpec",
     "ObjectSpec",
     "Pose",
     "RobotSpec",
@@ -142,6 +143,29 @@ class CollisionSettings:
     self_collision: bool = True
 
 
+@dataclasses.dataclass(frozen=True, eq=False)
+class DrawerSpec:
+    """A drawer (experiment V-C): robot ``robot`` of the scene, actuated through its handle.
+
+    Attributes:
+        name: The drawer's name (also its robot's name).
+        robot: Index of its one-joint robot in ``Scene.robots``.
+        pose: The cabinet's pose: origin at its bottom centre, x out of the front.
+        size: Outer cabinet size (depth, width, height).
+        travel: How far the drawer opens (m).
+        handle: 4x4 grasp frame of the handle in the cabinet frame, drawer closed.
+        contents: Objects that start inside the drawer (held by it at first).
+    """
+
+    name: str
+    robot: int
+    pose: Pose
+    size: np.ndarray
+    travel: float
+    handle: np.ndarray
+    contents: tuple[int, ...]
+
+
 @dataclasses.dataclass(frozen=True)
 class WeightRateLimits:
     """Bounds on dw_ij/dt (experiment V-E), per second.
@@ -227,6 +251,12 @@ class Scene:
     #: K grasp orientations about the long axis, theta + k * 2 pi / K, chosen
     #: per segment by the weights gamma_ijk (V-D); 1: the single grasp theta.
     grasp_orientations: int = 1
+    #: Drawers; their robots come after the scene's own robots.
+    drawers: tuple[DrawerSpec, ...] = ()
+
+    def drawer_of(self, robot: int) -> DrawerSpec | None:
+        """The drawer whose robot is ``robot``, or None for an ordinary robot."""
+        return next((d for d in self.drawers if d.robot == robot), None)
 
     @property
     def segments(self) -> int:
@@ -485,7 +515,91 @@ _TOP_KEYS = {
     "solver",
     "weight_rate",
     "grasp_orientations",
+    "drawers",
 }
+
+
+def _read_drawers(
+    reader: _Reader, node: Any, robots: list[RobotSpec], objects: list[ObjectSpec]
+) -> tuple[list[DrawerSpec], list[RobotSpec], list[ObstacleSpec]]:
+    """Drawers, their one-joint robots and their cabinets' plates (obstacles)."""
+    from dtamp._drawer import drawer_model
+
+    if not isinstance(node, list):
+        raise reader.fail("drawers", "expected a list of drawers")
+    drawers, new_robots, plates = [], [], []
+    for k, item in enumerate(node):
+        field = f"drawers[{k}]"
+        item = reader.mapping(
+            item, field, {"name", "pose", "size", "travel", "hold_height"}, {"name", "pose", "size", "travel"}
+        )
+        name = reader.string(item["name"], _join(field, "name"))
+        pose = reader.pose(item["pose"], _join(field, "pose"))
+        if abs(pose.rotation[2, 2] - 1.0) > 1e-9:
+            raise reader.fail(_join(field, "pose"), "a cabinet must stand upright (rotated about z only)")
+        size = reader.vector(item["size"], _join(field, "size"), 3, positive=True)
+        if min(size) < 0.15:
+            raise reader.fail(_join(field, "size"), f"every side must be at least 0.15 m, got {min(size):g}")
+        travel = reader.number(item["travel"], _join(field, "travel"), positive=True)
+        if travel > 0.9 * size[0]:
+            raise reader.fail(
+                _join(field, "travel"), f"must be at most 0.9 x the depth ({0.9 * size[0]:.3g} m), got {travel:g}"
+            )
+        cabinet = pose.matrix()
+        inside = []
+        hold_height = 0.03
+        from dtamp._drawer import drawer_geometry
+
+        probe = drawer_geometry(size, hold_height)
+        depth, width, floor_top = probe.inner
+        tray_x = probe.hold_frame[0, 3]
+        for j, obj in enumerate(objects):
+            local = np.linalg.inv(cabinet) @ np.append(obj.start.position, 1.0)
+            if abs(local[0] - tray_x) < 0.5 * depth and abs(local[1]) < 0.5 * width and 0 < local[2] < size[2]:
+                inside.append(j)
+        if "hold_height" in item:
+            hold_height = reader.number(item["hold_height"], _join(field, "hold_height"), positive=True)
+        elif inside:
+            obj = objects[inside[0]]
+            down = np.argmax(np.abs(obj.start.rotation.T @ np.array([0.0, 0.0, 1.0])))
+            hold_height = 0.5 * float(obj.size[down])
+        model, geometry = drawer_model(name, size, travel, hold_height)
+        for j in inside:
+            obj = objects[j]
+            rot_local = cabinet[:3, :3].T @ obj.start.rotation
+            long_dir = rot_local[:, obj.long_axis]
+            local = np.linalg.inv(cabinet) @ np.append(obj.start.position, 1.0)
+            expected = geometry.hold_frame[2, 3]
+            if abs(abs(long_dir[1]) - 1.0) > 1e-6 or abs(local[2] - expected) > 1e-3:
+                raise reader.fail(
+                    f"objects[{j}].start",
+                    f"object '{obj.name}' starts inside drawer '{name}': it must lie on the tray's floor "
+                    f"(z = {expected + pose.position[2]:.4g}) with its long axis across the drawer (the cabinet's y)",
+                )
+        robot = RobotSpec(name=name, model=model, mount=pose, rest=np.zeros(1))
+        drawers.append(
+            DrawerSpec(
+                name=name,
+                robot=len(robots) + len(new_robots),
+                pose=pose,
+                size=size,
+                travel=travel,
+                handle=geometry.handle_frame,
+                contents=tuple(inside),
+            )
+        )
+        new_robots.append(robot)
+        for part, (center, part_size) in geometry.cabinet_boxes.items():
+            world = cabinet @ np.append(center, 1.0)
+            plates.append(
+                ObstacleSpec(
+                    name=f"{name}_{part}",
+                    size=part_size,
+                    pose=Pose(position=world[:3], rotation=pose.rotation.copy()),
+                    support=part == "top",
+                )
+            )
+    return drawers, new_robots, plates
 
 
 def _read_weight_rate(reader: _Reader, node: Any) -> WeightRateLimits:
@@ -548,6 +662,12 @@ def parse_scene(document: Any, file: str = "<string>", base_dir: Path | None = N
         raise reader.fail("obstacles", "expected a list of obstacles")
     obstacles = [_read_obstacle(reader, o, f"obstacles[{k}]") for k, o in enumerate(obstacles_node)]
     _unique_names(reader, obstacles, "obstacles")
+    drawers: list[DrawerSpec] = []
+    if "drawers" in doc:
+        drawers, drawer_robots, plates = _read_drawers(reader, doc["drawers"], robots, objects)
+        robots += drawer_robots
+        obstacles += plates
+        _unique_names(reader, obstacles, "obstacles")
     surfaces += [_support_surface(o) for o in obstacles if o.support]
     _unique_names(reader, robots, "robots")
     _unique_names(reader, objects, "objects")
@@ -570,6 +690,7 @@ def parse_scene(document: Any, file: str = "<string>", base_dir: Path | None = N
         collision=_read_dataclass(reader, doc.get("collision", {}), "collision", CollisionSettings),
         weight_rate=_read_weight_rate(reader, doc["weight_rate"]) if "weight_rate" in doc else None,
         grasp_orientations=reader.integer(doc.get("grasp_orientations", 1), "grasp_orientations", minimum=1),
+        drawers=tuple(drawers),
     )
     _check_resting_poses(reader, scene)
     _check_obstacles(reader, scene)
@@ -582,8 +703,11 @@ def _check_resting_poses(reader: _Reader, scene: Scene) -> None:
     """Start and goal must rest on a surface with a face down (tolerance 1 mm)."""
     from dtamp._geometry import resting_face, surface_height_np
 
+    in_drawer = {j for d in scene.drawers for j in d.contents}
     for k, obj in enumerate(scene.objects):
         for which in ("start", "goal"):
+            if which == "start" and k in in_drawer:
+                continue  # held by its drawer, checked by _read_drawers
             pose: Pose = getattr(obj, which)
             field = f"objects[{k}].{which}"
             face = resting_face(pose.rotation)

@@ -135,6 +135,10 @@ class Layout:
         # gamma_ijk per segment (V-D); empty unless the scene has K > 1.
         orientations = scene.grasp_orientations if scene.grasp_orientations > 1 else 0
         self.orientation = take(m, p, n_seg, orientations)
+        # Handle weights w_id of the ordinary robots (the actuators) for every
+        # drawer (V-C); drawers' own robots come last in scene.robots.
+        self.actuators = m - len(scene.drawers)
+        self.handle_weight = take(self.actuators, len(scene.drawers), n_seg)
         self.size = counter
 
     def robot_segment(self, robot: int, segment: int) -> np.ndarray:
@@ -535,7 +539,14 @@ def initial_guess(problem: Problem) -> np.ndarray:
         rest[d if d is not None else 0] = 1.0
         x[layout.rest[j]] = rest
     weight = scene.solver.initial_weight
-    x[layout.weight] = weight if weight >= 0 else 1.0 / max(len(scene.robots), len(scene.objects))
+    weight = weight if weight >= 0 else 1.0 / max(len(scene.robots), len(scene.objects))
+    x[layout.weight] = weight
+    x[layout.handle_weight] = weight
+    for drawer in scene.drawers:
+        # A drawer holds what starts inside it (V-C: initialized to 1), nothing else.
+        x[layout.weight[drawer.robot]] = 0.0
+        for j in drawer.contents:
+            x[layout.weight[drawer.robot, j]] = 1.0
     # Grasp angle: approach the object from above at its start pose.
     from dtamp.terms.grasp import top_down_theta
 
@@ -556,6 +567,7 @@ def warmup_mask(problem: Problem) -> np.ndarray:
         mask[layout.pose_rate[j]] = True
     if problem.scene.solver.warmup_freeze_weights:
         mask[layout.weight] = True
+        mask[layout.handle_weight] = True
     return mask
 
 

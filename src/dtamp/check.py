@@ -11,6 +11,9 @@ SciPy. A plan passes when
 * ``resting``: while nobody holds an object it lies with a face down on the
   surface under it (5 mm) and does not move (5 mm);
 * ``start_goal``: objects start at ``start`` and end at ``goal`` (5 mm);
+* ``actuated`` (scenes with drawers): a drawer's travel changes (faster than
+  1 mm/s) only while a robot holds its handle (handle weight >= 0.5), and a
+  robot holding a handle has its end effector at it (5 mm);
 * ``collision``: no two bodies penetrate deeper than 5 mm at any sample:
   the collision meshes of the written URDFs (as convex hulls, with
   python-fcl) at ``q``, the objects' boxes, the obstacles and the floor
@@ -121,7 +124,8 @@ def check_result(directory: str | Path, collisions: bool = True) -> CheckReport:
     if data.get("schema") != "dtamp.result/1":
         raise ValueError(f"{directory / 'result.json'}: not a dtamp.result/1 file")
     times = np.asarray(data["t"])
-    worst: dict[str, float] = {k: 0.0 for k in ("fk", "limits", "attached", "resting", "start_goal")}
+    checks = ("fk", "limits", "attached", "resting", "start_goal") + (("actuated",) if data.get("drawers") else ())
+    worst: dict[str, float] = {k: 0.0 for k in checks}
     failures: list[CheckFailure] = []
 
     def record(check: str, subject: str, t: float, amount: float, tolerance: float) -> None:
@@ -213,10 +217,44 @@ def check_result(directory: str | Path, collisions: bool = True) -> CheckReport:
             rest_anchor = anchor
             amount = max(amount, _corner_distance(pose, anchor, corners))
             record("resting", name, times[k], amount, POSE_TOLERANCE)
+    for drawer in data.get("drawers") or []:
+        _check_drawer(data, drawer, ee_world, times, record)
     if collisions:
         worst["collision"], found = check_collisions(directory, data)
         failures.extend(found)
     return CheckReport(worst=worst, failures=failures)
+
+
+#: A drawer is moving when its travel changes faster than this (m/s).
+DRAWER_SPEED = 1e-3
+
+
+def _check_drawer(data: dict, drawer: dict, ee_world: dict, times: np.ndarray, record) -> None:
+    """A drawer moves only while a robot holds its handle (weight >= 1/2, hand at the handle within 5 mm)."""
+    worst_key = "actuated"
+    robot = next(r for r in data["robots"] if r["name"] == drawer["robot"])
+    travel = np.asarray(robot["q"])[:, 0]
+    speed = np.abs(np.gradient(travel, times))
+    handle_in_ee = _pose_matrix(np.asarray(drawer["handle_in_ee"]))
+    handles = ee_world[robot["name"]] @ handle_in_ee
+    corners = 0.05 * np.array([[1, 1, 1], [1, -1, -1], [-1, 1, -1], [-1, -1, 1]], dtype=float)
+    weights = {
+        key.split("/")[0]: np.asarray(values)
+        for key, values in (data.get("handle_weights") or {}).items()
+        if key.split("/")[1] == drawer["name"]
+    }
+    for k in range(len(times)):
+        holders = [name for name, w in weights.items() if w[k] >= HOLD_THRESHOLD]
+        for name in holders:
+            record(
+                worst_key,
+                f"{name}/{drawer['name']}",
+                times[k],
+                _corner_distance(ee_world[name][k], handles[k], corners),
+                POSE_TOLERANCE,
+            )
+        if speed[k] > DRAWER_SPEED and not holders:
+            record(worst_key, drawer["name"], times[k], float(speed[k]), DRAWER_SPEED)
 
 
 # ---------------------------------------------------------------------------

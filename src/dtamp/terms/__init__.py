@@ -5,6 +5,26 @@ A term is a module with a builder decorated by
 :class:`dtamp.ResidualFamily` objects for a given transcription context.
 """
 
-from dtamp.terms import boundary, collision, grasp, grasp_orientation, limits, motion, resting, weight_rate
+from dtamp.terms import (
+    boundary,
+    collision,
+    drawer,
+    grasp,
+    grasp_orientation,
+    limits,
+    motion,
+    resting,
+    weight_rate,
+)
 
-__all__ = ["boundary", "collision", "grasp", "grasp_orientation", "limits", "motion", "resting", "weight_rate"]
+__all__ = [
+    "boundary",
+    "collision",
+    "drawer",
+    "grasp",
+    "grasp_orientation",
+    "limits",
+    "motion",
+    "resting",
+    "weight_rate",
+]

@@ -71,15 +71,24 @@ def build(ctx: TranscriptionContext) -> list[ResidualFamily]:
             subjects=tuple(ctx.pair_names[i][j] for i, j in pairs),
         )
     )
+    # A hand holds one object or one drawer handle at full weight; a drawer
+    # (the last robots) may hold several objects.
+    actuators = layout.actuators
     families.append(
         ResidualFamily(
             name="capacity",
             kind="inequality",
             residual=lambda local, p: 1.0 - jnp.sum(local, keepdims=True),
-            indices=np.array([layout.weight[i, :, k] for i in range(robots) for k in range(scene.segments)]),
-            params={"unused": np.zeros(robots * scene.segments)},
-            subjects=tuple(r.name for r in scene.robots for _ in range(scene.segments)),
-            times=np.array([ctx.segment_times(k, 0.0) for _ in range(robots) for k in range(scene.segments)]),
+            indices=np.array(
+                [
+                    np.concatenate([layout.weight[i, :, k], layout.handle_weight[i, :, k]])
+                    for i in range(actuators)
+                    for k in range(scene.segments)
+                ]
+            ),
+            params={"unused": np.zeros(actuators * scene.segments)},
+            subjects=tuple(scene.robots[i].name for i in range(actuators) for _ in range(scene.segments)),
+            times=np.array([ctx.segment_times(k, 0.0) for _ in range(actuators) for k in range(scene.segments)]),
         )
     )
     return families

@@ -1,0 +1,27 @@
+# Experiment V-C (Fig. 9): the block starts inside a closed drawer and must
+# end on the table beside the UR5. The drawer is a body of the scene (a
+# one-joint robot that holds the block, actuated through its handle): the
+# plan must open it before the block can come out.
+name: drawer
+horizon: 9.0
+nodes: 10
+robots:
+  - name: ur5
+    model: ur5
+    mount: {position: [0.0, 0.0, 0.0], rpy: [0.0, 0.0, 1.5707963267948966]}
+drawers:
+  # Cabinet 0.75 m in front of the UR5, its front (local +x) facing the robot.
+  - name: drawer
+    pose: {position: [0.0, 0.75, 0.0], rpy: [0.0, 0.0, -1.5707963267948966]}
+    size: [0.4, 0.5, 0.25]
+    travel: 0.25
+objects:
+  - name: block
+    size: [0.06, 0.06, 0.2]
+    # On the tray's floor, across the drawer (long axis along world x).
+    start: {position: [0.0, 0.7325, 0.065], rpy: [0.0, 1.5707963267948966, 0.0]}
+    goal: {position: [0.5, 0.1, 0.23], rpy: [0.0, 1.5707963267948966, 0.0]}
+obstacles:
+  - {name: table, size: [0.3, 0.3, 0.2], pose: {position: [0.5, 0.1, 0.1]}, support: true}
+surfaces:
+  - {name: floor, height: 0.0}
