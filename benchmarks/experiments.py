@@ -32,6 +32,8 @@ EXPERIMENTS = {
     "two_blocks_fa": ("two_blocks.yaml", ["objective.object_acceleration=1.0"], "two_blocks"),
     "reorient": ("reorient.yaml", [], None),
     "three_blocks": ("three_blocks.yaml", [], None),
+    "drawer": ("drawer.yaml", [], None),
+    "drawer_goal_on_top": ("drawer_goal_on_top.yaml", [], None),
     "wall": ("wall.yaml", [], None),
     "no_wall": ("no_wall.yaml", [], None),
 }

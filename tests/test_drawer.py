@@ -91,6 +91,7 @@ def test_drawer_events_read_picks_from_drawers_and_openings():
         ("place", 9.0, "block", "ur5"),
     ]
     assert out[1].source == "drawer" and "out of drawer" in out[1].describe()
+    assert out[0].until == 3.0 and out[0].to_dict()["until"] == 3.0 and out[1].to_dict()["from"] == "drawer"
 
 
 @pytest.mark.parametrize(

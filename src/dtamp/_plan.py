@@ -41,12 +41,13 @@ EE_LINK = "dtamp_ee"
 class Event:
     """One discrete action of the plan."""
 
-    type: str  # "pick" | "place" | "handover"
+    type: str  # "pick" | "place" | "handover" | "open" | "close"
     t: float
     object: str
     robot: str | None = None
     source: str | None = None  # handover: from
     target: str | None = None  # handover: to
+    until: float | None = None  # open / close: when the robot lets go of the handle
 
     def to_dict(self) -> dict[str, Any]:
         """The result.json form."""
@@ -55,12 +56,22 @@ class Event:
             out["from"], out["to"] = self.source, self.target
         else:
             out["robot"] = self.robot
+            if self.source:
+                out["from"] = self.source  # picked out of a drawer
+            if self.target:
+                out["into"] = self.target  # placed into a drawer
+            if self.until is not None:
+                out["until"] = self.until
         return out
 
     def describe(self) -> str:
         """One timeline line."""
         if self.type == "handover":
             return f"t = {self.t:6.2f} s  handover  {self.object}: {self.source} -> {self.target}"
+        if self.type in ("open", "close"):
+            return (
+                f"t = {self.t:6.2f} s  {self.type:<8}  {self.object} by {self.robot} (handle until {self.until:.2f} s)"
+            )
         where = ""
         if self.type == "pick" and self.source:
             where = f" (out of {self.source})"
@@ -153,7 +164,7 @@ def drawer_events(
                 change = travel[d, end + 1] - travel[d, k]
                 if abs(change) > 1e-3:
                     kind = "open" if change > 0 else "close"
-                    out.append(Event(kind, k * h, drawer, robot=actuator))
+                    out.append(Event(kind, k * h, drawer, robot=actuator, until=(end + 1) * h))
                 k = end + 1
     out.sort(key=lambda e: (e.t, e.object))
     return out

@@ -279,6 +279,10 @@ def gripper_commands(events: list[dict[str, Any]]) -> list[GripperCommand]:
         elif kind == "handover":
             out.append(GripperCommand(t, str(e["to"]), "close", obj, kind))
             out.append(GripperCommand(t, str(e["from"]), "open", obj, kind))
+        elif kind in ("open", "close") and "until" in e:
+            # A drawer: the gripper closes on its handle, pulls (or pushes), lets go.
+            out.append(GripperCommand(t, str(e["robot"]), "close", obj, kind))
+            out.append(GripperCommand(float(e["until"]), str(e["robot"]), "open", obj, kind))
     out.sort(key=lambda c: (c.t, c.command != "close"))
     return out
 
