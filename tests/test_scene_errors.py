@@ -203,8 +203,10 @@ def test_override_changes_only_the_named_field():
     path = SCENES / "paper" / "chain_2.yaml"
     base = dtamp.load_scene(path)
     changed = dtamp.load_scene(
-        path, overrides=["objective.object_acceleration=0.5", "robots[1].mount.position=[1.3, 0, 0]"]
+        path,
+        overrides=["objective.object_acceleration=0.5", "robots[1].mount.position=[1.3, 0, 0]", "penalty.max=1e10"],
     )
     assert changed.objective.object_acceleration == 0.5 and base.objective.object_acceleration == 0.0
     assert changed.robots[1].mount.position.tolist() == [1.3, 0.0, 0.0]
     assert changed.objective.joint_velocity == base.objective.joint_velocity
+    assert changed.penalty.max == 1e10  # "1e10" is a number here, though YAML 1.1 reads it as a string

@@ -21,8 +21,8 @@ turns it into
 
 The geometry is generated, not tuned: wall thickness 2 cm, 1.5 cm clearance
 between the tray and the cabinet on every side (more than the default
-collision margin of 1 cm), a handle 6 cm in front of the front panel so that
-a gripper holding it keeps clear of the panel.
+collision margin of 1 cm), a handle bar 10 cm in front of the front panel so
+that a gripper holding it keeps clear of the panel and the cabinet.
 """
 
 from __future__ import annotations
@@ -44,8 +44,9 @@ WALL = 0.02
 CLEARANCE = 0.015
 #: Height of the tray's back and side walls above its bottom plate.
 TRAY_WALL_HEIGHT = 0.04
-#: The handle's grasp point, in front of the front panel.
-HANDLE_STANDOFF = 0.06
+#: The handle's grasp point in front of the front panel (m): a gripper holding it
+#: keeps clear of the panel and the cabinet.
+HANDLE_STANDOFF = 0.10
 
 
 @dataclasses.dataclass(frozen=True)

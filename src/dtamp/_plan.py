@@ -26,6 +26,7 @@ from dtamp._rotations import matrix_to_pose_np, rotvec_to_matrix
 from dtamp._scene import Scene
 from dtamp._solver import SolveReport
 from dtamp._transcription import Problem
+from dtamp.terms._common import axis_rotation
 from dtamp.terms.grasp import grasp_in_object_np, orientation_angles
 
 __all__ = ["Event", "Result", "extract_events", "write_json_atomic"]
@@ -436,6 +437,12 @@ class Result:
         """A drawer in result.json: its robot, travel, and the handle in the robot's end-effector frame."""
         robot = self.scene.robots[drawer.robot]
         hold = robot.model.ee_offset  # tray -> end effector; the tray moves with the handle
+        layout, d = self.problem.layout, self.scene.drawers.index(drawer)
+        grasps = {}
+        for i in range(layout.actuators):
+            turn = np.eye(4)
+            turn[:3, :3] = axis_rotation(np.array([1.0, 0.0, 0.0]), float(self.x[layout.handle_angle[i, d]]), xp=np)
+            grasps[self.scene.robots[i].name] = matrix_to_pose_np(np.linalg.inv(hold) @ drawer.handle @ turn).tolist()
         return {
             "name": drawer.name,
             "robot": robot.name,
@@ -443,6 +450,7 @@ class Result:
             "size": drawer.size.tolist(),
             "pose": matrix_to_pose_np(drawer.pose.matrix()).tolist(),
             "handle_in_ee": matrix_to_pose_np(np.linalg.inv(hold) @ drawer.handle).tolist(),
+            "handle_grasps": grasps,
         }
 
     def save(self, out_dir: str | Path, violations: bool = True) -> Path:

@@ -576,6 +576,14 @@ def _read_drawers(
                     f"object '{obj.name}' starts inside drawer '{name}': it must lie on the tray's floor "
                     f"(z = {expected + pose.position[2]:.4g}) with its long axis across the drawer (the cabinet's y)",
                 )
+            # The drawer holds it at the tray's centre line; it may sit anywhere along its long axis.
+            centre = cabinet @ geometry.hold_frame
+            if abs(local[0] - geometry.hold_frame[0, 3]) > 1e-3:
+                raise reader.fail(
+                    f"objects[{j}].start.position",
+                    f"object '{obj.name}' starts inside drawer '{name}': its centre must be on the tray's centre "
+                    f"line, {centre[0, 3]:.4g}, {centre[1, 3]:.4g} in x, y (or shifted along the object's long axis)",
+                )
         robot = RobotSpec(name=name, model=model, mount=pose, rest=np.zeros(1))
         drawers.append(
             DrawerSpec(
@@ -833,6 +841,12 @@ def _apply_override(document: Any, override: str, file: str) -> Any:
         value = yaml.safe_load(text)
     except yaml.YAMLError as exc:
         raise SceneError(file, field, f"VALUE is not valid YAML: {getattr(exc, 'problem', exc)}") from None
+    if isinstance(value, str):
+        # YAML 1.1 reads "1e10" (no dot, no sign) as a string; on a command line it is a number.
+        try:
+            value = float(value)
+        except ValueError:
+            pass
     steps: list[str | int] = []
     for part in key.split("."):
         match = _PATH_PART.match(part)

@@ -139,6 +139,8 @@ class Layout:
         # drawer (V-C); drawers' own robots come last in scene.robots.
         self.actuators = m - len(scene.drawers)
         self.handle_weight = take(self.actuators, len(scene.drawers), n_seg)
+        # The angle about the handle's bar at which each actuator grasps it.
+        self.handle_angle = take(self.actuators, len(scene.drawers))
         self.size = counter
 
     def robot_segment(self, robot: int, segment: int) -> np.ndarray:
@@ -502,33 +504,44 @@ def initial_guess(problem: Problem) -> np.ndarray:
     the last, which is at the goal (experiment V-A); ``linear`` interpolates
     position and rotation vector from start to goal; ``windows`` does so for
     object j only inside the j-th of P equal, non-overlapping time windows
-    (the schedule heuristic of Fig. 6, experiment V-B).
+    (the schedule heuristic of Fig. 6, experiment V-B), after a window in
+    which each drawer with contents opens (V-C).
     """
     scene, layout = problem.scene, problem.layout
     x = np.zeros(layout.size)
     nodes = scene.nodes
     for i, robot in enumerate(scene.robots):
         x[layout.joint[i]] = np.broadcast_to(robot.rest, (nodes, robot.model.dof))
+    windows = _task_windows(scene)
+    for d, drawer in enumerate(scene.drawers):
+        if scene.solver.object_init == "windows" and drawer.contents:
+            # The drawer opens in its window (before its contents move), then stays open.
+            first, last = windows[f"drawer:{d}"]
+            alpha = np.clip((np.arange(nodes) - first) / max(last - first, 1), 0.0, 1.0)
+            x[layout.joint[drawer.robot]] = (alpha * drawer.travel)[:, None]
+            x[layout.joint_rate[drawer.robot][first + 1 : last]] = drawer.travel / _window_duration(scene, first, last)
     for j, obj in enumerate(scene.objects):
         start_rv = matrix_to_rotvec_np(obj.start.rotation)
         goal_rv = _closest_rotvec(matrix_to_rotvec_np(obj.goal.rotation), start_rv)
         start = np.concatenate([obj.start.position, start_rv])
         goal = np.concatenate([obj.goal.position, goal_rv])
         if scene.solver.object_init in ("linear", "windows"):
-            # ``windows`` (Fig. 6): object j moves only inside the j-th of P
-            # consecutive, non-overlapping windows of nodes; ``linear``: one
-            # window spanning the whole horizon.
-            first, last = 0, nodes - 1
-            if scene.solver.object_init == "windows":
-                # The windows share out segments 1..N-1: the robots start at
-                # rest, so nothing can move during the first segment.
-                count, span = len(scene.objects), scene.segments - 1
-                first, last = 1 + int(j * span / count), 1 + int((j + 1) * span / count)
+            # ``windows`` (Fig. 6): object j moves only inside its window;
+            # ``linear``: one window spanning the whole horizon.
+            first, last = windows.get(f"object:{j}", (0, nodes - 1))
             alpha = np.clip((np.arange(nodes) - first) / max(last - first, 1), 0.0, 1.0)[:, None]
             poses = (1 - alpha) * start + alpha * goal
-            duration = (last - first) * scene.horizon / scene.segments
             rates = np.zeros((nodes, 6))
-            rates[first + 1 : last] = (goal - start) / duration
+            rates[first + 1 : last] = (goal - start) / _window_duration(scene, first, last)
+            holder = next((dd for dd in scene.drawers if j in dd.contents), None)
+            if holder is not None and f"drawer:{scene.drawers.index(holder)}" in windows:
+                # Until its own window, an object in a drawer rides along as the drawer opens.
+                axis = holder.pose.rotation[:, 0]
+                shift = axis * x[layout.joint[holder.robot]][:, :1]
+                poses[: first + 1, :3] += shift[: first + 1]
+                poses[first + 1 :, :3] += (1 - alpha[first + 1 :]) * shift[first]
+                rates[: first + 1, :3] += axis * x[layout.joint_rate[holder.robot]][: first + 1, :1]
+                rates[first + 1 : last, :3] -= shift[first] / _window_duration(scene, first, last)
             x[layout.pose_rate[j]] = rates
         else:
             poses = np.broadcast_to(start, (nodes, 6)).copy()
@@ -555,6 +568,27 @@ def initial_guess(problem: Problem) -> np.ndarray:
     if layout.orientation.size:
         x[layout.orientation] = 1.0 / layout.orientation.shape[-1]
     return x
+
+
+def _task_windows(scene: Scene) -> dict[str, tuple[int, int]]:
+    """``solver.object_init: windows``: consecutive node windows sharing out segments 1..N-1.
+
+    The tasks, in order: every drawer with contents (opened in its window),
+    then every object. The robots start at rest, so nothing can move during
+    the first segment.
+    """
+    if scene.solver.object_init != "windows":
+        return {}
+    tasks = [f"drawer:{d}" for d, drawer in enumerate(scene.drawers) if drawer.contents]
+    tasks += [f"object:{j}" for j in range(len(scene.objects))]
+    span = scene.segments - 1
+    return {
+        task: (1 + int(k * span / len(tasks)), 1 + int((k + 1) * span / len(tasks))) for k, task in enumerate(tasks)
+    }
+
+
+def _window_duration(scene: Scene, first: int, last: int) -> float:
+    return max(last - first, 1) * scene.horizon / scene.segments
 
 
 def warmup_mask(problem: Problem) -> np.ndarray:

@@ -235,8 +235,13 @@ def _check_drawer(data: dict, drawer: dict, ee_world: dict, times: np.ndarray, r
     robot = next(r for r in data["robots"] if r["name"] == drawer["robot"])
     travel = np.asarray(robot["q"])[:, 0]
     speed = np.abs(np.gradient(travel, times))
-    handle_in_ee = _pose_matrix(np.asarray(drawer["handle_in_ee"]))
-    handles = ee_world[robot["name"]] @ handle_in_ee
+    grasps = drawer.get("handle_grasps") or {}
+    default = _pose_matrix(np.asarray(drawer["handle_in_ee"]))
+
+    def handle_for(name: str) -> np.ndarray:
+        grasp = _pose_matrix(np.asarray(grasps[name])) if name in grasps else default
+        return ee_world[robot["name"]] @ grasp
+
     corners = 0.05 * np.array([[1, 1, 1], [1, -1, -1], [-1, 1, -1], [-1, -1, 1]], dtype=float)
     weights = {
         key.split("/")[0]: np.asarray(values)
@@ -250,7 +255,7 @@ def _check_drawer(data: dict, drawer: dict, ee_world: dict, times: np.ndarray, r
                 worst_key,
                 f"{name}/{drawer['name']}",
                 times[k],
-                _corner_distance(ee_world[name][k], handles[k], corners),
+                _corner_distance(ee_world[name][k], handle_for(name)[k], corners),
                 POSE_TOLERANCE,
             )
         if speed[k] > DRAWER_SPEED and not holders:

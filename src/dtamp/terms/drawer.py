@@ -3,7 +3,11 @@
 For actuator (ordinary robot) i and drawer d with handle frame h_d(q_d), the
 handle weight w_id on each segment enters
 
-* the position constraint (3) at the handle: w_id (f_i(m_i) - h_d(q_d)) = 0;
+* the position constraint (3) at the handle: w_id (f_i(m_i) - h_d(q_d, phi_id)) = 0,
+  where phi_id, a variable per pair like theta for objects, is the angle about
+  the handle's bar at which robot i grasps it (a gripper closes on a bar from
+  any side; with the angle fixed level the UR5 could not hold the handle and
+  stay clear of the floor, measured);
 * the velocity constraint (4) of the drawer:
   dh_d/dt - sum_i w_id df_i/dt = 0, so the drawer's travel q_d changes only
   while a robot holds the handle (with the weights summing to one);
@@ -21,14 +25,20 @@ import jax.numpy as jnp
 import numpy as np
 
 from dtamp._transcription import CONSTRAINT_POINTS, ResidualFamily, TranscriptionContext, register_term
-from dtamp.terms._common import feature_rate, pose_features, spline_point
+from dtamp.terms._common import axis_rotation, feature_rate, pose_features, spline_point
 
 
-def handle_frame(q: jax.Array, p: dict) -> tuple[jax.Array, jax.Array]:
-    """World frame of a drawer's handle at travel ``q[0]`` (``p``: cabinet rotation, position, handle)."""
+def handle_frame(q: jax.Array, p: dict, angle: jax.Array | float = 0.0) -> tuple[jax.Array, jax.Array]:
+    """World grasp frame of a drawer's handle at travel ``q[0]``, turned by ``angle`` about the bar.
+
+    ``p``: cabinet rotation and position, handle frame (x along the bar). A
+    gripper may close on the bar from any side: the angle about the bar is a
+    variable of each robot-drawer pair, like theta for objects.
+    """
     rotation, position, handle = p["cabinet_rotation"], p["cabinet_position"], p["handle"]
     local = handle[:3, 3] + jnp.array([1.0, 0.0, 0.0]) * q[0]
-    return rotation @ handle[:3, :3], position + rotation @ local
+    turn = axis_rotation(jnp.array([1.0, 0.0, 0.0]), angle)
+    return rotation @ handle[:3, :3] @ turn, position + rotation @ local
 
 
 def _drawer_params(ctx: TranscriptionContext, d: int) -> dict:
@@ -56,9 +66,9 @@ def build(ctx: TranscriptionContext) -> list[ResidualFamily]:
         def handle_position(local, p, model=model, dof=dof):
             q, _, _ = spline_point(local[: 4 * dof], dof, p["s"], h)
             travel, _, _ = spline_point(local[4 * dof : 4 * dof + 4], 1, p["s"], h)
-            weight = local[-1]
+            weight, angle = local[-2], local[-1]
             ee = pose_features(model.forward_kinematics_frame(q, p["mount"]))
-            return weight * (ee - pose_features(handle_frame(travel, p)))
+            return weight * (ee - pose_features(handle_frame(travel, p, angle)))
 
         indices, subjects, times = [], [], []
         params: dict = {"s": [], "mount": [], "cabinet_rotation": [], "cabinet_position": [], "handle": []}
@@ -72,7 +82,7 @@ def build(ctx: TranscriptionContext) -> list[ResidualFamily]:
                                 [
                                     layout.robot_segment(i, k),
                                     layout.robot_segment(drawer.robot, k),
-                                    [layout.handle_weight[i, d, k]],
+                                    [layout.handle_weight[i, d, k], layout.handle_angle[i, d]],
                                 ]
                             )
                         )
