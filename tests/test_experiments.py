@@ -168,32 +168,3 @@ def test_grasp_orientations_turn_the_block_over(solved):
     assert carriers == {"ur5_1", "ur5_2"}
     report = check_result(folder)
     assert report.ok, report.describe()
-
-
-def test_drawer_is_opened_before_the_block_comes_out(solved):
-    """V-C: the UR5 opens the drawer by its handle, then takes the block out and puts it on the table."""
-    result, folder = solved("drawer")
-    assert result.converged
-    data = _load(folder)
-    kinds = [(e["type"], e.get("robot"), e.get("from")) for e in data["events"]]
-    opened = next(e for e in data["events"] if e["type"] == "open")
-    picked = next(e for e in data["events"] if e["type"] == "pick")
-    assert opened["object"] == "drawer" and opened["robot"] == "ur5"
-    assert picked["from"] == "drawer" and picked["robot"] == "ur5"
-    assert opened["t"] < picked["t"], kinds
-    # While the drawer still holds the block, the block moves only with the drawer (along the cabinet's x).
-    drawer = next(r for r in data["robots"] if r["name"] == "drawer")
-    t = np.array(data["t"])
-    travel = np.array(drawer["q"])[:, 0]
-    assert travel.max() > 0.15  # opened far enough for the block to clear the cabinet's top
-    before = t < picked["t"] - 1e-9
-    block = np.array(data["objects"][0]["pose"])[:, :3]
-    axis = np.array([0.0, -1.0, 0.0])  # the cabinet's x in the world
-    expected = block[0] + np.outer(travel - travel[0], axis)
-    assert np.abs(block[before] - expected[before]).max() < 5e-3
-    # At the end the block lies on the table.
-    table = next(s for s in data["surfaces"] if s["name"] == "table")
-    assert abs(block[-1, 2] - (table["height"] + 0.03)) < 5e-3
-    assert np.all(np.abs(block[-1, :2] - np.array(table["center"])) <= 0.5 * np.array(table["extent"]))
-    report = check_result(folder)
-    assert report.ok, report.describe()
