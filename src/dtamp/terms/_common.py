@@ -54,7 +54,9 @@ def pose_features(frame: Frame) -> Float[Array, "9"]:
     return jnp.concatenate([pos, ORIENTATION_LENGTH * rot[:, 0], ORIENTATION_LENGTH * rot[:, 2]])
 
 
-def axis_rotation(axis: Float[Array, "3"], angle: Float[Array, ""], xp: Any = jnp) -> Float[Array, "3 3"]:
+def axis_rotation(
+    axis: Float[Array, "3"] | np.ndarray, angle: Float[Array, ""] | float, xp: Any = jnp
+) -> Float[Array, "3 3"]:
     """Rotation by ``angle`` about a unit axis (``xp``: ``jax.numpy`` or ``numpy``)."""
     k = xp.array([[0.0, -axis[2], axis[1]], [axis[2], 0.0, -axis[0]], [-axis[1], axis[0], 0.0]])
     return xp.eye(3) + xp.sin(angle) * k + (1.0 - xp.cos(angle)) * (k @ k)
