@@ -168,3 +168,21 @@ def test_grasp_orientations_turn_the_block_over(solved):
     assert carriers == {"ur5_1", "ur5_2"}
     report = check_result(folder)
     assert report.ok, report.describe()
+
+
+def test_result_reader_accepts_box_collision_primitives(solved, tmp_path):
+    """Mobile platforms and drawer trays are boxes in the collision model; the viewer's reader keeps them."""
+    from dtamp.resultfile import load_plan
+
+    _, folder = solved("two_blocks")
+    data = _load(folder)
+    box = {"link": "base_link", "box": {"size": [0.5, 0.4, 0.3], "pose": [0, 0, 0.15, 1, 0, 0, 0]}}
+    data["robots"][0]["collision"].append(box)
+    seed = tmp_path / "boxes"
+    seed.mkdir()
+    (seed / "result.json").write_text(json.dumps(data))
+    (seed / "robots").symlink_to(folder / "robots")
+    plan = load_plan(seed)
+    (boxes,) = [r.collision_boxes for r in plan.robots]
+    assert len(boxes) == 1 and boxes[0].size.tolist() == [0.5, 0.4, 0.3]
+    assert len(plan.robots[0].collision) == len(data["robots"][0]["collision"]) - 1

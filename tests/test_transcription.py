@@ -42,9 +42,9 @@ def _table_scene():
             {"name": "table", "height": 0.4, "center": [0.5, 0.3], "extent": [0.4, 0.3]},
         ],
         "objective": {"object_acceleration": 0.1},
-        # Collision families included, at 3 samples per segment to keep the
-        # dense reference Jacobian of the assembly test small.
-        "collision": {"samples_per_segment": 3},
+        # Collision families have their own Jacobian tests (test_collision.py);
+        # without them the dense reference assembly compiles in seconds.
+        "collision": {"enabled": False},
     }
     return dtamp.parse_scene(doc, file="table.yaml")
 

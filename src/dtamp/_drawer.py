@@ -36,7 +36,7 @@ from pathlib import Path
 import numpy as np
 
 from dtamp import _config
-from dtamp._robot import RobotModel, load_robot_model
+from dtamp._robot import RobotModel, load_robot_model, write_urdf_element
 
 __all__ = ["DrawerGeometry", "drawer_geometry", "drawer_model"]
 
@@ -172,13 +172,7 @@ def drawer_urdf(name: str, geometry: DrawerGeometry, travel: float, path: Path) 
         False,
     )
     _fixed(robot, "tray_to_handle", "tray", "handle")
-    tree = ET.ElementTree(robot)
-    ET.indent(tree)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_suffix(".tmp")
-    tree.write(tmp, encoding="unicode", xml_declaration=True)
-    tmp.replace(path)
-    return path
+    return write_urdf_element(robot, path)
 
 
 def drawer_model(name: str, size: np.ndarray, travel: float, hold_height: float) -> tuple[RobotModel, DrawerGeometry]:

@@ -566,6 +566,11 @@ def mobile_manipulator_urdf(
     ET.SubElement(fix, "parent", {"link": "platform"})
     ET.SubElement(fix, "child", {"link": arm.root_link})
     ET.SubElement(fix, "origin", {"xyz": f"{arm_offset!r} 0 {sz!r}", "rpy": "0 0 0"})
+    return write_urdf_element(robot, path)
+
+
+def write_urdf_element(robot: ET.Element, path: Path) -> Path:
+    """Write a generated ``<robot>`` element to ``path`` atomically (a reader never sees half a file)."""
     tree = ET.ElementTree(robot)
     ET.indent(tree)
     path.parent.mkdir(parents=True, exist_ok=True)

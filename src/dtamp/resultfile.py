@@ -178,6 +178,15 @@ class Capsule:
 
 
 @dataclasses.dataclass(frozen=True)
+class CollisionBox:
+    """A collision box in a link's frame (``pose``: 7, centre and rotation; ``size``: 3)."""
+
+    link: str
+    size: np.ndarray
+    pose: np.ndarray
+
+
+@dataclasses.dataclass(frozen=True)
 class Obstacle:
     """A box obstacle."""
 
@@ -203,6 +212,8 @@ class RobotTrack:
     node_q: np.ndarray | None = None
     node_qd: np.ndarray | None = None
     collision: list[Capsule] = dataclasses.field(default_factory=list)
+    #: Box primitives of the collision model (a mobile platform, a drawer's tray).
+    collision_boxes: list[CollisionBox] = dataclasses.field(default_factory=list)
 
     @property
     def exact(self) -> bool:
@@ -405,6 +416,16 @@ def plan_from_dict(data: Any, folder: Path, path: Path | None = None) -> PlanFil
             track.node_qd = r.array(r.get(raw, "node_qd", f"{w}.node_qd"), f"{w}.node_qd", (nodes, n))
         for c, cap in enumerate(raw.get("collision") or []):
             cw = f"{w}.collision[{c}]"
+            if isinstance(cap, dict) and "box" in cap:
+                box = cap["box"]
+                track.collision_boxes.append(
+                    CollisionBox(
+                        link=str(r.get(cap, "link", f"{cw}.link")),
+                        size=r.array(r.get(box, "size", f"{cw}.box.size"), f"{cw}.box.size", (3,)),
+                        pose=r.array(r.get(box, "pose", f"{cw}.box.pose"), f"{cw}.box.pose", (7,)),
+                    )
+                )
+                continue
             track.collision.append(
                 Capsule(
                     link=str(r.get(cap, "link", f"{cw}.link")),
