@@ -30,7 +30,7 @@ def test_drawer_is_a_one_joint_robot_with_a_cabinet(drawer_problem):
     (drawer,) = scene.drawers
     robot = scene.robots[drawer.robot]
     assert robot.name == "drawer" and robot.model.joint_types == ("prismatic",)
-    assert robot.model.lower.tolist() == [0.0] and robot.model.upper.tolist() == [0.25]
+    assert robot.model.lower.tolist() == [0.0] and robot.model.upper.tolist() == [0.3]
     assert drawer.contents == (0,)
     names = {o.name for o in scene.obstacles}
     assert {"drawer_top", "drawer_left", "drawer_right", "drawer_back"} <= names

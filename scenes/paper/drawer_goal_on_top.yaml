@@ -12,11 +12,11 @@ robots:
     mount: {position: [0.0, 0.0, 0.0], rpy: [0.0, 0.0, 1.5707963267948966]}
 drawers:
   # Cabinet 0.95 m in front of the UR5, its front (local +x) facing the robot: the handle is 0.65 m
-  # from the UR5 when closed, 0.4 m when fully open (at 0.75 m the arm could not hold it open).
+  # from the UR5 when closed, 0.35 m when fully open (at 0.75 m the arm could not hold it open).
   - name: drawer
     pose: {position: [0.0, 0.95, 0.0], rpy: [0.0, 0.0, -1.5707963267948966]}
     size: [0.4, 0.5, 0.25]
-    travel: 0.25
+    travel: 0.3
 objects:
   - name: block
     size: [0.06, 0.06, 0.2]
