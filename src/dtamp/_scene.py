@@ -523,7 +523,7 @@ def _read_drawers(
     reader: _Reader, node: Any, robots: list[RobotSpec], objects: list[ObjectSpec]
 ) -> tuple[list[DrawerSpec], list[RobotSpec], list[ObstacleSpec]]:
     """Drawers, their one-joint robots and their cabinets' plates (obstacles)."""
-    from dtamp._drawer import drawer_model
+    from dtamp._drawer import drawer_geometry, drawer_model
 
     if not isinstance(node, list):
         raise reader.fail("drawers", "expected a list of drawers")
@@ -546,17 +546,18 @@ def _read_drawers(
                 _join(field, "travel"), f"must be at most 0.9 x the depth ({0.9 * size[0]:.3g} m), got {travel:g}"
             )
         cabinet = pose.matrix()
-        inside = []
-        hold_height = 0.03
-        from dtamp._drawer import drawer_geometry
-
-        probe = drawer_geometry(size, hold_height)
-        depth, width, floor_top = probe.inner
+        to_cabinet = np.linalg.inv(cabinet)
+        starts = {j: to_cabinet @ np.append(obj.start.position, 1.0) for j, obj in enumerate(objects)}
+        # The tray's extent does not depend on the hold height.
+        probe = drawer_geometry(size, 0.03)
+        depth, width, _ = probe.inner
         tray_x = probe.hold_frame[0, 3]
-        for j, obj in enumerate(objects):
-            local = np.linalg.inv(cabinet) @ np.append(obj.start.position, 1.0)
-            if abs(local[0] - tray_x) < 0.5 * depth and abs(local[1]) < 0.5 * width and 0 < local[2] < size[2]:
-                inside.append(j)
+        inside = [
+            j
+            for j, local in starts.items()
+            if abs(local[0] - tray_x) < 0.5 * depth and abs(local[1]) < 0.5 * width and 0 < local[2] < size[2]
+        ]
+        hold_height = 0.03
         if "hold_height" in item:
             hold_height = reader.number(item["hold_height"], _join(field, "hold_height"), positive=True)
         elif inside:
@@ -568,7 +569,7 @@ def _read_drawers(
             obj = objects[j]
             rot_local = cabinet[:3, :3].T @ obj.start.rotation
             long_dir = rot_local[:, obj.long_axis]
-            local = np.linalg.inv(cabinet) @ np.append(obj.start.position, 1.0)
+            local = starts[j]
             expected = geometry.hold_frame[2, 3]
             if abs(abs(long_dir[1]) - 1.0) > 1e-6 or abs(local[2] - expected) > 1e-3:
                 raise reader.fail(
