@@ -143,6 +143,27 @@ class Layout:
         self.handle_angle = take(self.actuators, len(scene.drawers))
         self.size = counter
 
+    def elimination_keys(self) -> np.ndarray:
+        """Per variable, where it sits in time, for the factorization's ordering.
+
+        Node variables get ``2k`` (node k), segment variables ``2s + 1``
+        (between nodes s and s + 1), and variables that every segment shares
+        (grasp parameters, handle angles) ``inf``. Sorted by this key, J^T J
+        is banded apart from a dense border of the shared variables, which
+        :class:`dtamp._solver.BandedCholesky` factors with LAPACK.
+        """
+        keys = np.full(self.size, np.inf)
+        for block in (*self.joint, *self.joint_rate, *self.pose, *self.pose_rate):
+            keys[block] = 2.0 * np.arange(block.shape[0]).reshape((-1,) + (1,) * (block.ndim - 1))
+        for block in self.rest:
+            keys[block] = 2.0 * np.arange(block.shape[0])[:, None] + 1.0
+        # weight [m, p, S], orientation [m, p, S, K], handle_weight [a, D, S]
+        for block in (self.weight, self.orientation, self.handle_weight):
+            if block.size:
+                segment = np.arange(block.shape[2]).reshape((1, 1, -1) + (1,) * (block.ndim - 3))
+                keys[block] = np.broadcast_to(2.0 * segment + 1.0, block.shape)
+        return keys
+
     def robot_segment(self, robot: int, segment: int) -> np.ndarray:
         """Indices ``[q_k, qd_k, q_k+1, qd_k+1]`` (flattened, 4n)."""
         q, qd = self.joint[robot], self.joint_rate[robot]

@@ -66,9 +66,13 @@ def build(ctx: TranscriptionContext) -> list[ResidualFamily]:
             name="weight_bounds",
             kind="inequality",
             residual=lambda local, p: jnp.concatenate([local, 1.0 - local]),
-            indices=np.array([layout.weight[i, j] for i, j in pairs]),
-            params={"unused": np.zeros(len(pairs))},
-            subjects=tuple(ctx.pair_names[i][j] for i, j in pairs),
+            # One instance per segment: an instance spanning all segments
+            # would make J^T J's pattern couple every segment's weights and
+            # ruin the band of the time ordering.
+            indices=np.array([[layout.weight[i, j, k]] for i, j in pairs for k in range(scene.segments)]),
+            params={"unused": np.zeros(len(pairs) * scene.segments)},
+            subjects=tuple(ctx.pair_names[i][j] for i, j in pairs for _ in range(scene.segments)),
+            times=np.array([ctx.segment_times(k, 0.0) for _ in pairs for k in range(scene.segments)]),
         )
     )
     # A hand holds one object or one drawer handle at full weight; a drawer
