@@ -155,22 +155,22 @@ class BandedCholesky:
             np.linalg.LinAlgError: The matrix is not positive definite.
         """
         import scipy.linalg
-        from scipy.linalg import lapack
 
+        band_factor, band_solve = scipy.linalg.get_lapack_funcs(("pbtrf", "pbtrs"), dtype=np.float64)
         n1, g = self.interior, self.border
         band = np.zeros((n1, self.bandwidth + 1))
         band.reshape(-1)[self._band_flat] = data[self._band_entries]
-        factor, info = lapack.dpbtrf(band.T, lower=1)
+        factor, info = band_factor(band.T, lower=1)
         if info != 0:
             raise np.linalg.LinAlgError(f"band not positive definite (dpbtrf info {info})")
         permuted = np.asarray(rhs, dtype=float)[self.order]
-        interior_part, info = lapack.dpbtrs(factor, permuted[:n1], lower=1)
+        interior_part, info = band_solve(factor, permuted[:n1], lower=1)
         if g:
             coupling = np.zeros((n1, g))
             coupling.reshape(-1)[self._coupling_flat] = data[self._coupling_entries]
             corner = np.zeros((g, g))
             corner.reshape(-1)[self._corner_flat] = data[self._corner_entries]
-            solved_coupling, info = lapack.dpbtrs(factor, coupling, lower=1)
+            solved_coupling, info = band_solve(factor, coupling, lower=1)
             schur = corner - coupling.T @ solved_coupling
             schur_factor = scipy.linalg.cho_factor(schur, lower=True, check_finite=False)
             border_part = scipy.linalg.cho_solve(schur_factor, permuted[n1:] - coupling.T @ interior_part)
