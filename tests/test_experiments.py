@@ -186,3 +186,58 @@ def test_result_reader_accepts_box_collision_primitives(solved, tmp_path):
     (boxes,) = [r.collision_boxes for r in plan.robots]
     assert len(boxes) == 1 and boxes[0].size.tolist() == [0.5, 0.4, 0.3]
     assert len(plan.robots[0].collision) == len(data["robots"][0]["collision"]) - 1
+
+
+def test_drawer_is_opened_before_the_block_is_taken_out(solved):
+    """V-C: the robot opens the drawer, then takes the block out and puts it on the table."""
+    result, folder = solved("drawer")
+    assert result.converged
+    data = _load(folder)
+    from dtamp.resultfile import pose_to_matrix
+
+    kinds = [(e.type, e.object, e.robot, e.source) for e in result.events]
+    assert kinds[0] == ("open", "drawer", "ur5", None)
+    assert kinds[1:] == [("pick", "block", "ur5", "drawer"), ("place", "block", "ur5", None)]
+    opened, pick = result.events[0], result.events[1]
+    assert opened.until is not None and opened.until <= pick.t
+    t = np.array(data["t"])
+    drawer = next(r for r in data["robots"] if r["name"] == "drawer")
+    travel = np.array(drawer["q"])[:, 0]
+    # Open far enough for the block to clear the cabinet's top before it is lifted.
+    assert travel[np.searchsorted(t, pick.t)] >= 0.2
+    # Until the pick the block rides in the tray: fixed in the drawer's frame.
+    before = t <= pick.t - 1e-9
+    tray = [pose_to_matrix(p) for p in np.array(drawer["ee_pose"])[before]]
+    block = [pose_to_matrix(p) for p in np.array(data["objects"][0]["pose"])[before]]
+    in_tray = np.array([np.linalg.inv(a) @ b for a, b in zip(tray, block, strict=True)])
+    assert np.abs(in_tray[:, :3, 3] - in_tray[0, :3, 3]).max() < 5e-3
+    # ... and it moves with the drawer (it is carried out, not left behind).
+    moved = np.linalg.norm(np.array(data["objects"][0]["pose"])[:, :3] - data["objects"][0]["start"][:3], axis=1)
+    assert moved[before].max() >= 0.2
+    # At the end: out of the drawer, resting on the table at its goal.
+    end = np.array(data["objects"][0]["pose"][-1][:3])
+    np.testing.assert_allclose(end, data["objects"][0]["goal"][:3], atol=1e-2)
+    assert np.array(data["weights"]["drawer/block"])[-1] < 0.05
+    report = check_result(folder)
+    assert report.ok, report.describe()
+
+
+def test_actuated_check_fails_for_a_drawer_moving_on_its_own(solved, tmp_path):
+    """The drawer check can fail: the same plan with the hand's handle weight removed."""
+    import shutil
+
+    _, folder = solved("drawer")
+    data = _load(folder)
+    copy = tmp_path / "unheld"
+    shutil.copytree(folder, copy)
+    data["handle_weights"] = {key: [0.0] * len(values) for key, values in data["handle_weights"].items()}
+    (copy / "result.json").write_text(json.dumps(data))
+    report = check_result(copy)
+    assert not report.ok
+    failing = {(f.check, f.subject) for f in report.failures}
+    assert ("actuated", "drawer") in failing
+    # A weight claiming the hand holds the handle the whole time fails too: the hand leaves it.
+    data["handle_weights"] = {key: [1.0] * len(values) for key, values in data["handle_weights"].items()}
+    (copy / "result.json").write_text(json.dumps(data))
+    failing = {(f.check, f.subject) for f in check_result(copy).failures}
+    assert ("actuated", "ur5/drawer") in failing

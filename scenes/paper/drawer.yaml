@@ -31,3 +31,9 @@ solver:
   # heuristic extended to drawers); the paper initializes the block linearly
   # and the drawer closed, from which our solve never grasps the handle.
   object_init: windows
+penalty:
+  # Equalities start 10x stiffer than the default 1e3: from 1e3 the pick out of
+  # the tray ends stationary at 1.06 mm (tolerance 1 mm), the drawer keeping a
+  # share of the block's weight in the pick segment; from 1e4 it converges
+  # (0.73 mm, 121 iterations). See docs/experiments.md.
+  equality: 1.0e+4

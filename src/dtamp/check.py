@@ -12,7 +12,8 @@ SciPy. A plan passes when
   surface under it (5 mm) and does not move (5 mm);
 * ``start_goal``: objects start at ``start`` and end at ``goal`` (5 mm);
 * ``actuated`` (scenes with drawers): a drawer's travel changes (faster than
-  1 mm/s) only while a robot holds its handle (handle weight >= 0.5), and a
+  1 mm/s, mean over an interval between samples) only while a robot holds its
+  handle (handle weight >= 0.5 at either end of the interval), and a
   robot holding a handle has its end effector at it (5 mm);
 * ``collision``: no two bodies penetrate deeper than 5 mm at any sample:
   the collision meshes of the written URDFs (as convex hulls, with
@@ -234,7 +235,10 @@ def _check_drawer(data: dict, drawer: dict, ee_world: dict, times: np.ndarray, r
     worst_key = "actuated"
     robot = next(r for r in data["robots"] if r["name"] == drawer["robot"])
     travel = np.asarray(robot["q"])[:, 0]
-    speed = np.abs(np.gradient(travel, times))
+    # Mean speed over each interval between samples. A central difference at
+    # a sample would mix the motion before a release (weights switch exactly
+    # at segment boundaries, which are samples) into the sample after it.
+    interval_speed = np.abs(np.diff(travel)) / np.diff(times)
     grasps = drawer.get("handle_grasps") or {}
     default = _pose_matrix(np.asarray(drawer["handle_in_ee"]))
 
@@ -248,8 +252,10 @@ def _check_drawer(data: dict, drawer: dict, ee_world: dict, times: np.ndarray, r
         for key, values in (data.get("handle_weights") or {}).items()
         if key.split("/")[1] == drawer["name"]
     }
+    held = np.zeros(len(times), dtype=bool)
     for k in range(len(times)):
         holders = [name for name, w in weights.items() if w[k] >= HOLD_THRESHOLD]
+        held[k] = bool(holders)
         for name in holders:
             record(
                 worst_key,
@@ -258,8 +264,10 @@ def _check_drawer(data: dict, drawer: dict, ee_world: dict, times: np.ndarray, r
                 _corner_distance(ee_world[name][k], handle_for(name)[k], corners),
                 POSE_TOLERANCE,
             )
-        if speed[k] > DRAWER_SPEED and not holders:
-            record(worst_key, drawer["name"], times[k], float(speed[k]), DRAWER_SPEED)
+    # The drawer may move over an interval only if a hand holds it at one of
+    # its ends (a grasp or release falls on a sample).
+    for k in np.flatnonzero((interval_speed > DRAWER_SPEED) & ~held[:-1] & ~held[1:]):
+        record(worst_key, drawer["name"], times[k], float(interval_speed[k]), DRAWER_SPEED)
 
 
 # ---------------------------------------------------------------------------
