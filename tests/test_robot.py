@@ -106,3 +106,41 @@ def test_malformed_urdf_is_a_clear_error(tmp_path):
     good = get_builtin_model("ur5").urdf_path
     with pytest.raises(dtamp.RobotModelError, match="no_such_link"):
         dtamp.load_robot_model(good, flange_link="no_such_link")
+
+
+def test_parsed_models_are_cached_by_file_contents(tmp_path, monkeypatch):
+    """A second load reads the cache; an edited URDF is parsed again, a broken entry too."""
+    import dataclasses
+
+    from dtamp._robot import _model_cache_file, _model_cache_key, load_robot_model
+
+    monkeypatch.setenv("DTAMP_CACHE_DIR", str(tmp_path / "cache"))
+    source = get_builtin_model("ur5").urdf_path
+    urdf = tmp_path / "arm.urdf"
+    urdf.write_text(source.read_text())
+    first = load_robot_model(urdf, flange_link="tool0")
+    entry = _model_cache_file(_model_cache_key(urdf, "tool0", None, None, None, None))
+    assert entry is not None and entry.is_file()
+    second = load_robot_model(urdf, flange_link="tool0")
+    for field in dataclasses.fields(first):
+        a, b = getattr(first, field.name), getattr(second, field.name)
+        if isinstance(a, np.ndarray):
+            np.testing.assert_array_equal(a, b, err_msg=field.name)
+        else:
+            assert a == b, field.name
+    # Narrow one joint's limits in the file: the cached chain must not be used.
+    text = urdf.read_text()
+    marker = 'name="shoulder_pan_joint"'
+    head, tail = text.split(marker, 1)
+    limit_start = tail.index("<limit")
+    limit_end = tail.index("/>", limit_start) + 2
+    tail = tail[:limit_start] + '<limit effort="1" lower="-1.0" upper="1.0" velocity="1"/>' + tail[limit_end:]
+    urdf.write_text(head + marker + tail)
+    edited = load_robot_model(urdf, flange_link="tool0")
+    assert edited.lower[0] == -1.0 and edited.upper[0] == 1.0
+    # A corrupted entry is ignored and parsed again.
+    entry = _model_cache_file(_model_cache_key(urdf, "tool0", None, None, None, None))
+    assert entry is not None
+    entry.write_text("{not json")
+    again = load_robot_model(urdf, flange_link="tool0")
+    assert again.upper[0] == 1.0

@@ -73,10 +73,11 @@ def surface_height_params(surfaces: Sequence[SurfaceSpec]) -> dict[str, np.ndarr
     }
 
 
-def smooth_surface_height(params: dict[str, jax.Array], xy: jax.Array) -> jax.Array:
+def smooth_surface_height(params: dict[str, jax.Array] | dict[str, np.ndarray], xy: jax.Array) -> jax.Array:
     """Floor height plus each table's rise times a smooth footprint indicator."""
+    floor = jnp.asarray(params["floor"])
     if params["rise"].shape[0] == 0:
-        return params["floor"]
+        return floor
     offset = jnp.abs(xy[None, :] - params["center"]) - params["half_extent"]
     inside = jnp.prod(jax.nn.sigmoid(-offset / EDGE_WIDTH), axis=1)
-    return params["floor"] + jnp.sum(inside * params["rise"])
+    return floor + jnp.sum(inside * params["rise"])

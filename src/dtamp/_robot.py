@@ -10,7 +10,9 @@ from __future__ import annotations
 
 import dataclasses
 import importlib.metadata
+import json
 import math
+import os
 import xml.etree.ElementTree as ET
 from collections.abc import Callable
 from functools import lru_cache
@@ -339,11 +341,100 @@ def load_robot_model(
         RobotModelError: The file is missing or malformed, the link is
             unknown, or the chain has joints dtamp does not support.
     """
-    import yourdfpy  # local: heavy import, only needed while loading
-
     path = Path(urdf_path).expanduser().resolve()
     if not path.is_file():
         raise RobotModelError(f"URDF file not found: {path}")
+    # Parsed chains are cached by the file's bytes and the arguments, so a
+    # later process skips importing yourdfpy and trimesh (about a second).
+    key = _model_cache_key(path, flange_link, ee_offset, name, default_rest, gripper_capsule)
+    cached = _read_cached_model(key, path)
+    if cached is not None:
+        return cached
+    model = _parse_robot_model(path, flange_link, ee_offset, name, default_rest, gripper_capsule)
+    _write_cached_model(key, model)
+    return model
+
+
+def _model_cache_key(path: Path, *arguments: Any) -> str:
+    import hashlib
+
+    digest = hashlib.sha256(path.read_bytes())
+    digest.update(repr([str(path), *(np.asarray(a).tolist() if a is not None else None for a in arguments)]).encode())
+    digest.update(Path(__file__).read_bytes())
+    return digest.hexdigest()[:32]
+
+
+def _model_cache_file(key: str) -> Path | None:
+    from dtamp import _config
+
+    folder = _config.cache_dir()
+    return None if folder is None else folder / "dtamp-models" / f"{key}.json"
+
+
+def _read_cached_model(key: str, path: Path) -> RobotModel | None:
+    file = _model_cache_file(key)
+    if file is None or not file.is_file():
+        return None
+    try:
+        doc = json.loads(file.read_text())
+        return RobotModel(
+            name=doc["name"],
+            urdf_path=path,
+            root_link=doc["root_link"],
+            flange_link=doc["flange_link"],
+            ee_offset=np.array(doc["ee_offset"], dtype=float),
+            joint_names=tuple(doc["joint_names"]),
+            joint_types=tuple(doc["joint_types"]),
+            joint_origins=np.array(doc["joint_origins"], dtype=float).reshape(-1, 4, 4),
+            joint_axes=np.array(doc["joint_axes"], dtype=float).reshape(-1, 3),
+            tail=np.array(doc["tail"], dtype=float),
+            lower=np.array(doc["lower"], dtype=float),
+            upper=np.array(doc["upper"], dtype=float),
+            default_rest=np.array(doc["default_rest"], dtype=float),
+            gripper_capsule=tuple(doc["gripper_capsule"]) if doc["gripper_capsule"] is not None else None,
+        )
+    except (OSError, ValueError, KeyError, TypeError):  # a broken entry is parsed again
+        return None
+
+
+def _write_cached_model(key: str, model: RobotModel) -> None:
+    file = _model_cache_file(key)
+    if file is None:
+        return
+    doc = {
+        "name": model.name,
+        "root_link": model.root_link,
+        "flange_link": model.flange_link,
+        "ee_offset": model.ee_offset.tolist(),
+        "joint_names": list(model.joint_names),
+        "joint_types": list(model.joint_types),
+        "joint_origins": model.joint_origins.tolist(),
+        "joint_axes": model.joint_axes.tolist(),
+        "tail": model.tail.tolist(),
+        "lower": model.lower.tolist(),
+        "upper": model.upper.tolist(),
+        "default_rest": model.default_rest.tolist(),
+        "gripper_capsule": list(model.gripper_capsule) if model.gripper_capsule is not None else None,
+    }
+    try:
+        file.parent.mkdir(parents=True, exist_ok=True)
+        tmp = file.with_suffix(f".{os.getpid()}.tmp")
+        tmp.write_text(json.dumps(doc))
+        tmp.replace(file)
+    except OSError:  # a read-only cache only costs time
+        pass
+
+
+def _parse_robot_model(
+    path: Path,
+    flange_link: str,
+    ee_offset: np.ndarray | None,
+    name: str | None,
+    default_rest: np.ndarray | None,
+    gripper_capsule: tuple[float, float, float] | None,
+) -> RobotModel:
+    import yourdfpy  # local: heavy import, only needed while parsing
+
     try:
         urdf = yourdfpy.URDF.load(
             str(path),

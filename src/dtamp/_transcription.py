@@ -284,13 +284,13 @@ class Problem:
         for lower, off in zip(positions, offsets, strict=True):
             target = np.full(lower.size, self.hessian_nnz, dtype=np.int32)
             target[lower] = inverse[off : off + int(lower.sum())]
-            targets.append(jnp.asarray(target))
+            targets.append(_to_device(target))
         self._scatter = tuple(
-            (jnp.asarray(f.indices[::run].astype(np.int32)), target)
+            (_to_device(f.indices[::run].astype(np.int32)), target)
             for f, run, target in zip(self.families, self._runs, targets, strict=True)
         )
         self._data = tuple(
-            (jnp.asarray(f.indices.astype(np.int32)), jax.tree_util.tree_map(jnp.asarray, f.params))
+            (_to_device(f.indices.astype(np.int32)), jax.tree_util.tree_map(_to_device, f.params))
             for f in self.families
         )
         self._rows_per_instance = {id(f): self._family_rows(f) for f in self.families}
@@ -326,7 +326,7 @@ class Problem:
         if self._compiled:
             return 0.0
         start = time.perf_counter()
-        x, penalty = jnp.zeros(self.size), jnp.ones(2)
+        x, penalty = _to_device(np.zeros(self.size)), _to_device(np.ones(2))
         loaded = _kernel_cache.load_or_export(
             self._kernel_key(),
             {
@@ -377,12 +377,12 @@ class Problem:
 
     def linearize(self, x: np.ndarray, penalty: tuple[float, float]) -> tuple[float, np.ndarray, np.ndarray, dict]:
         """Cost ||r||^2, gradient J^T r, lower triangle of J^T J (CSC pattern) and violations."""
-        cost, grad, hess, raw = self._linearize(jnp.asarray(x), jnp.asarray(penalty), self._data, self._scatter)
+        cost, grad, hess, raw = self._linearize(_to_device(x), _to_device(penalty), self._data, self._scatter)
         return float(cost), np.asarray(grad), np.asarray(hess), self._violations(raw)
 
     def cost(self, x: np.ndarray, penalty: tuple[float, float]) -> tuple[float, float]:
         """(total cost, objective part) at x."""
-        total, objective = self._cost(jnp.asarray(x), jnp.asarray(penalty), self._data)
+        total, objective = self._cost(_to_device(x), _to_device(penalty), self._data)
         return float(total), float(objective)
 
     def _violations(self, raw: tuple) -> dict[str, float]:
@@ -413,6 +413,16 @@ class Problem:
                 )
         details.sort(key=lambda d: -d["amount"])
         return details
+
+
+def _to_device(array: Any) -> jax.Array:
+    """A NumPy value on the default device, without compiling anything.
+
+    ``jnp.asarray`` runs a small compiled program per call in this JAX
+    version; at build time that was about 30 programs (0.3 s per process,
+    cache hits included).
+    """
+    return jax.device_put(np.asarray(array))
 
 
 def _family_terms(residual, kind, weight, mode, x, penalty, idx, params):

@@ -48,10 +48,13 @@ def invert(frame: Frame) -> Frame:
     return rot_t, -rot_t @ frame[1]
 
 
-def pose_features(frame: Frame) -> Float[Array, "9"]:
-    """Position and two scaled rotation columns: smooth, zero difference iff equal poses."""
+def pose_features(frame: Frame | tuple[np.ndarray, np.ndarray], xp: Any = jnp) -> Float[Array, "9"]:
+    """Position and two scaled rotation columns: smooth, zero difference iff equal poses.
+
+    ``xp=numpy`` evaluates it on constants at build time without compiling.
+    """
     rot, pos = frame
-    return jnp.concatenate([pos, ORIENTATION_LENGTH * rot[:, 0], ORIENTATION_LENGTH * rot[:, 2]])
+    return xp.concatenate([pos, ORIENTATION_LENGTH * rot[:, 0], ORIENTATION_LENGTH * rot[:, 2]])
 
 
 def axis_rotation(

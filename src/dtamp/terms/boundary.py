@@ -25,7 +25,7 @@ def build(ctx: TranscriptionContext) -> list[ResidualFamily]:
     for j, obj in enumerate(scene.objects):
         for node, pose in ((0, obj.start), (last, obj.goal)):
             indices.append(np.concatenate([layout.pose[j][node], layout.pose_rate[j][node]]))
-            targets.append(np.asarray(pose_features((jnp.asarray(pose.rotation), jnp.asarray(pose.position)))))
+            targets.append(pose_features((np.asarray(pose.rotation), np.asarray(pose.position)), xp=np))
             subjects.append(obj.name)
             times.append(node * ctx.segment_duration)
     families = [

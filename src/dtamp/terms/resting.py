@@ -28,7 +28,7 @@ def build(ctx: TranscriptionContext) -> list[ResidualFamily]:
     axes_signs = [resting_axis_sign(d) for d in range(RESTING_ORIENTATIONS)]
     down_axis = np.array([a for a, _ in axes_signs])
     down_sign = np.array([s for _, s in axes_signs])
-    surfaces = {k: jnp.asarray(v) for k, v in ctx.surfaces.items()}
+    surfaces = {k: np.asarray(v) for k, v in ctx.surfaces.items()}
 
     def resting(local, p):
         pose, _, _ = spline_point(local[:24], 6, p["s"], h)
