@@ -241,3 +241,28 @@ def test_actuated_check_fails_for_a_drawer_moving_on_its_own(solved, tmp_path):
     (copy / "result.json").write_text(json.dumps(data))
     failing = {(f.check, f.subject) for f in check_result(copy).failures}
     assert ("actuated", "ur5/drawer") in failing
+
+
+def test_plan_file_gives_the_grasp_orientation_in_use(solved):
+    """The viewer draws a held V-D block from PlanFile.object_in_ee: it must follow gamma."""
+    from dtamp.resultfile import load_plan, pose_to_matrix
+
+    _, folder = solved("reorient")
+    plan = load_plan(folder)
+    used = set()
+    for robot in plan.robots:
+        for k, time in enumerate(plan.t):
+            obj = plan.objects[0]
+            if plan.holder(obj.name, float(time)) != robot.name:
+                continue
+            in_ee = plan.object_in_ee(robot.name, obj.name, float(time))
+            assert in_ee is not None
+            if not np.allclose(in_ee, plan.grasps[f"{robot.name}/{obj.name}"]["object_in_ee"]):
+                used.add(robot.name)
+            drawn = pose_to_matrix(robot.ee_pose[k]) @ pose_to_matrix(in_ee)
+            actual = pose_to_matrix(obj.pose[k])
+            assert np.linalg.norm(drawn[:3, 3] - actual[:3, 3]) < 5e-3
+            assert np.abs(drawn[:3, :3] - actual[:3, :3]).max() < 2e-2
+    # Some held samples use an orientation other than the first (k = 0), so
+    # drawing with the pair's single object_in_ee would be wrong there.
+    assert used

@@ -333,6 +333,23 @@ class PlanFile:
         )
         return best[1] if best[0] >= HOLD_THRESHOLD else None
 
+    def object_in_ee(self, robot: str, obj: str, time: float) -> np.ndarray | None:
+        """The pose [7] of ``obj`` in ``robot``'s end-effector frame while held at ``time``.
+
+        With grasp orientations (V-D) it is the orientation whose weight gamma
+        is largest at the sample at or before ``time``; otherwise the pair's
+        single ``object_in_ee``. None when result.json has no grasp for the pair.
+        """
+        key = f"{robot}/{obj}"
+        grasp = self.grasps.get(key) or {}
+        orientations = grasp.get("orientations")
+        gammas = (self.data.get("grasp_orientation_weights") or {}).get(key)
+        if orientations and gammas:
+            k = int(np.clip(np.searchsorted(self.t, time + 1e-9, side="right") - 1, 0, len(self.t) - 1))
+            values = [float(np.asarray(v)[k]) for v in gammas.values()]
+            return np.asarray(orientations[int(np.argmax(values))], dtype=float)
+        return None if "object_in_ee" not in grasp else np.asarray(grasp["object_in_ee"], dtype=float)
+
     def gripper_commands(self) -> list[GripperCommand]:
         """Gripper open/close commands from the events (see :func:`gripper_commands`)."""
         return gripper_commands(self.events)

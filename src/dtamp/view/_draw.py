@@ -383,9 +383,9 @@ class PlanScene:
                     finger.position = (0.0, side * (0.5 * gap + 0.006), -0.03)
             for obj, node in zip(plan.objects, self._objects, strict=True):
                 holder = plan.holder(obj.name, self.time)
-                grasp = plan.grasps.get(f"{holder}/{obj.name}") or {}
-                if holder in ee_world and "object_in_ee" in grasp:
-                    mat = ee_world[holder] @ pose_to_matrix(grasp["object_in_ee"])
+                in_ee = plan.object_in_ee(holder, obj.name, self.time) if holder in ee_world else None
+                if holder is not None and in_ee is not None:
+                    mat = ee_world[holder] @ pose_to_matrix(in_ee)
                 else:
                     mat = pose_to_matrix(obj.pose_at(self.time))
                 node.wxyz = matrix_to_quat(mat[:3, :3])
