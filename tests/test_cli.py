@@ -40,3 +40,20 @@ def test_demo_command_hands_over(tmp_path):
     assert main(["check", str(out)]) == 0
     # An existing result is not overwritten without --force.
     assert main(["demo", "--out", str(out)]) == 2
+
+
+def test_info_into_a_closed_pipe_is_not_an_error(monkeypatch, capsys):
+    """`dtamp info SCENE | head -1`: the reader leaves early; no traceback, exit code 0."""
+    import io
+    import os
+
+    read_end, write_end = os.pipe()
+    os.close(read_end)
+    broken = io.TextIOWrapper(io.FileIO(write_end, "w"), write_through=True)
+    monkeypatch.setattr("sys.stdout", broken)
+    try:
+        code = main(["info", str(SCENES / "paper" / "chain_1.yaml")])
+    finally:
+        monkeypatch.undo()
+    assert code == 0
+    assert "Traceback" not in capsys.readouterr().err
