@@ -52,3 +52,31 @@ def test_user_terms_are_not_cached():
 
     assert dtamp.build_problem(scene, [extra])._kernel_key() is None
     assert _kernel_cache.load_or_export(None, {}) is None
+
+
+def test_objective_weights_are_arguments_not_baked_constants(tmp_path, monkeypatch):
+    """A sweep over objective weights reuses one compiled kernel, and the weight still acts."""
+    monkeypatch.setenv("DTAMP_CACHE_DIR", str(tmp_path / "jax"))
+    base = dtamp.load_scene(SCENES / "paper" / "chain_1.yaml", overrides=["collision.enabled=false"])
+    heavier = dtamp.load_scene(
+        SCENES / "paper" / "chain_1.yaml",
+        overrides=["collision.enabled=false", f"objective.joint_velocity={3.0 * base.objective.joint_velocity}"],
+    )
+    first, second = dtamp.build_problem(base), dtamp.build_problem(heavier)
+    assert second._kernel_key() == first._kernel_key()
+    first.compile()
+    second.compile()
+    assert len(list((tmp_path / "jax" / "dtamp-kernels").iterdir())) == 2  # one linearize, one cost
+    x = np.random.default_rng(1).normal(0.0, 0.2, first.size)
+    name = "joint_velocity"
+    only = [f for f in first.families if f.name == name]
+    assert only, "the scene has a joint-velocity term"
+    # Objective parts: the heavier scene's joint-velocity part is three times the base's.
+    _, objective_base = first.cost(x, (1e3, 1e6))
+    _, objective_heavy = second.cost(x, (1e3, 1e6))
+    import jax
+
+    part = sum(
+        float(f.weight) * float(np.sum(np.asarray(jax.vmap(f.residual)(x[f.indices], f.params)) ** 2)) for f in only
+    )
+    np.testing.assert_allclose(objective_heavy - objective_base, 2.0 * part, rtol=1e-9)

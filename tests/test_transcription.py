@@ -98,7 +98,7 @@ def test_assembled_gradient_and_gauss_newton_matrix(table_problem):
     # Dense reference: stack scaled residuals of all families and differentiate.
     def all_residuals(xx):
         parts = []
-        for fam, (idx, params) in zip(problem.families, problem._data, strict=True):
+        for fam, (idx, params, _) in zip(problem.families, problem._data, strict=True):
             value = jax.vmap(fam.residual)(xx[idx], params).reshape(-1)
             if fam.kind == "objective":
                 parts.append(jnp.sqrt(fam.weight) * value)

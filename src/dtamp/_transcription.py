@@ -290,13 +290,17 @@ class Problem:
             for f, run, target in zip(self.families, self._runs, targets, strict=True)
         )
         self._data = tuple(
-            (_to_device(f.indices.astype(np.int32)), jax.tree_util.tree_map(_to_device, f.params))
+            # The weight travels as an argument, not a baked constant, so a
+            # solve with other objective weights reuses the compiled kernels.
+            (
+                _to_device(f.indices.astype(np.int32)),
+                jax.tree_util.tree_map(_to_device, f.params),
+                _to_device(np.float64(f.weight)),
+            )
             for f in self.families
         )
         self._rows_per_instance = {id(f): self._family_rows(f) for f in self.families}
-        self._spec = tuple(
-            (f.residual, f.kind, float(f.weight), f.linearize or self._jacobian_mode(f)) for f in self.families
-        )
+        self._spec = tuple((f.residual, f.kind, f.linearize or self._jacobian_mode(f)) for f in self.families)
         self.rows = int(sum(f.instances * self._rows_per_instance[id(f)] for f in self.families))
 
     def _jacobian_mode(self, fam: ResidualFamily) -> str:
@@ -360,13 +364,12 @@ class Problem:
             self.size,
             self.hessian_nnz,
         ]
-        for fam, (idx, params) in zip(self.families, self._data, strict=True):
+        for fam, (idx, params, _) in zip(self.families, self._data, strict=True):
             leaves = [(tuple(a.shape), str(a.dtype)) for a in jax.tree_util.tree_leaves(params)]
             parts.append(
                 (
                     fam.name,
                     fam.kind,
-                    fam.weight,
                     fam.key,
                     tuple(idx.shape),
                     str(jax.tree_util.tree_structure(params)),
@@ -396,7 +399,7 @@ class Problem:
     def violation_details(self, x: np.ndarray) -> list[dict[str, Any]]:
         """Per instance violations, largest first: family, subject, time, amount."""
         details = []
-        for fam, (idx, params) in zip(self.families, self._data, strict=True):
+        for fam, (idx, params, _) in zip(self.families, self._data, strict=True):
             if fam.kind == "objective":
                 continue
             values = np.asarray(jax.vmap(fam.residual)(jnp.asarray(x)[idx], params))
@@ -456,7 +459,7 @@ def _linearize_impl(spec, x, penalty, data, scatter, size, nnz):
     grad = jnp.zeros(size)
     hess = jnp.zeros(nnz)
     raw = []
-    for (residual, kind, weight, mode), (idx, params), (run_idx, target) in zip(spec, data, scatter, strict=True):
+    for (residual, kind, mode), (idx, params, weight), (run_idx, target) in zip(spec, data, scatter, strict=True):
         value, r, jac = _family_terms(residual, kind, weight, mode, x, penalty, idx, params)
         cost = cost + jnp.sum(r * r)
         # Stack the rows of each run of instances that share their variables.
@@ -479,7 +482,7 @@ def _linearize_impl(spec, x, penalty, data, scatter, size, nnz):
 def _cost_impl(spec, x, penalty, data):
     total = jnp.zeros(())
     objective = jnp.zeros(())
-    for (residual, kind, weight, _mode), (idx, params) in zip(spec, data, strict=True):
+    for (residual, kind, _mode), (idx, params, weight) in zip(spec, data, strict=True):
         value = jax.vmap(residual)(x[idx], params)
         if kind == "objective":
             part = weight * jnp.sum(value * value)
