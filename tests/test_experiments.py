@@ -266,3 +266,34 @@ def test_plan_file_gives_the_grasp_orientation_in_use(solved):
     # Some held samples use an orientation other than the first (k = 0), so
     # drawing with the pair's single object_in_ee would be wrong there.
     assert used
+
+
+def _first_pick_and_handovers(result):
+    picks = [e for e in result.events if e.type == "pick"]
+    handovers = [e for e in result.events if e.type == "handover"]
+    return picks[0], handovers
+
+
+@pytest.mark.parametrize(
+    "scene_name, first_picker, handover",
+    [("wall", "ur5", ("ur5", "kinova")), ("no_wall", "kinova", None)],
+)
+def test_the_wall_decides_who_carries_the_block(solved, scene_name, first_picker, handover):
+    """V-A: with the wall the UR5 picks and hands over to the Kinova; without it the Kinova works alone."""
+    result, folder = solved(scene_name)
+    assert result.converged
+    pick, handovers = _first_pick_and_handovers(result)
+    assert pick.robot == first_picker
+    if handover is None:
+        assert not handovers
+        assert {e.robot for e in result.events} == {"kinova"}
+    else:
+        assert [(e.source, e.target) for e in handovers] == [handover]
+    last = result.events[-1]
+    assert last.type == "place" and last.robot == "kinova"
+    data = _load(folder)
+    obj = data["objects"][0]
+    np.testing.assert_allclose(obj["pose"][-1][:3], obj["goal"][:3], atol=1e-2)
+    report = check_result(folder)
+    assert report.ok, report.describe()
+    assert report.worst["collision"] <= 5e-3
