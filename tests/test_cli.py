@@ -55,5 +55,8 @@ def test_info_into_a_closed_pipe_is_not_an_error(monkeypatch, capsys):
         code = main(["info", str(SCENES / "paper" / "chain_1.yaml")])
     finally:
         monkeypatch.undo()
+        # Close the descriptor now: left to the garbage collector, the
+        # wrapper would close whatever file reuses that number by then.
+        broken.close()
     assert code == 0
     assert "Traceback" not in capsys.readouterr().err

@@ -103,32 +103,51 @@ def test_time_limit_ends_the_solve_with_the_best_iterate(tmp_path):
     assert data["solver"]["status"] == "time_limit" and data["converged"] is False
 
 
+_TRAP_SCRIPT = """
+import sys
+import jax.numpy as jnp
+import numpy as np
+import dtamp
+
+scene = dtamp.load_scene(sys.argv[1], overrides=["collision.enabled=false"])
+scene = scene.replace(solver=scene.solver.__class__(max_iterations=15, warmup_iterations=0))
+
+def trap(ctx):
+    index = ctx.layout.weight[0, 0, 4]
+    return [
+        dtamp.ResidualFamily(
+            name="trap",
+            kind="objective",
+            residual=lambda local, p: jnp.concatenate([10.0 * (local - 2.0), jnp.log(1.5 - local)]),
+            indices=np.array([[index]]),
+            params={"unused": np.zeros(1)},
+        )
+    ]
+
+seen = []
+result = dtamp.solve(scene, extra_terms=[trap], progress=lambda it: seen.append(it.cost))
+print("finite", bool(np.all(np.isfinite(result.x)) and np.all(np.isfinite(seen)) and seen))
+print("weight", float(result.x[result.problem.layout.weight[0, 0, 4]]))
+"""
+
+
 def test_non_finite_trial_steps_never_reach_the_iterate():
-    """A term that is NaN beyond w = 1.5 while pulling w towards 2: steps into it are rejected."""
-    import jax.numpy as jnp
-    import numpy as np
+    """A term that is NaN beyond w = 1.5 while pulling w towards 2: steps into it are rejected.
 
-    import dtamp
-
-    scene = dtamp.load_scene(SCENES / "paper" / "chain_1.yaml")
-    scene = scene.replace(solver=scene.solver.__class__(max_iterations=15, warmup_iterations=0))
-
-    def trap(ctx):
-        index = ctx.layout.weight[0, 0, 4]
-        return [
-            dtamp.ResidualFamily(
-                name="trap",
-                kind="objective",
-                residual=lambda local, p: jnp.concatenate([10.0 * (local - 2.0), jnp.log(1.5 - local)]),
-                indices=np.array([[index]]),
-                params={"unused": np.zeros(1)},
-            )
-        ]
-
-    seen = []
-    result = dtamp.solve(scene, extra_terms=[trap], progress=lambda it: seen.append(it.cost))
-    assert np.all(np.isfinite(result.x)) and np.all(np.isfinite(seen)) and seen
-    assert result.x[result.problem.layout.weight[0, 0, 4]] < 1.5
+    Run in a fresh process: in the long test process, XLA's serialization of
+    this kernel for the persistent cache crashed (a user term is compiled
+    without dtamp's exported-kernel cache); alone it does not.
+    """
+    proc = subprocess.run(
+        [sys.executable, "-c", _TRAP_SCRIPT, str(SCENES / "paper" / "chain_1.yaml")],
+        capture_output=True,
+        text=True,
+        timeout=600,
+    )
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    lines = dict(line.split(" ", 1) for line in proc.stdout.splitlines() if " " in line)
+    assert lines["finite"] == "True"
+    assert float(lines["weight"]) < 1.5
 
 
 def test_two_processes_write_the_same_result(tmp_path):

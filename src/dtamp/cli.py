@@ -617,6 +617,7 @@ def main(argv: list[str] | None = None) -> int:
         # not raise again.
         devnull = os.open(os.devnull, os.O_WRONLY)
         os.dup2(devnull, sys.stdout.fileno())
+        os.close(devnull)
         return 0
 
 
