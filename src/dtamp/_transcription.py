@@ -423,14 +423,8 @@ class Problem:
 
 
 def _to_device(array: Any) -> jax.Array:
-    """A NumPy value on the default device, without compiling anything.
-
-    ``jnp.asarray`` runs a small compiled program per call in this JAX
-    version; at build time that was about 30 programs (0.3 s per process,
-    cache hits included). Per iteration the kernels take NumPy arrays
-    directly, the cheapest call (12 us against 38 us through ``jnp.asarray``).
-    """
-    return jax.device_put(np.asarray(array))
+    """A value on the default device (a copy, never an alias of a NumPy buffer)."""
+    return jnp.asarray(array)
 
 
 def _family_terms(residual, kind, weight, mode, x, penalty, idx, params):
