@@ -44,3 +44,18 @@ def finite_difference_jacobian(residual, local, params, eps: float = 1e-6):
     steps = eps * jnp.eye(local.shape[0])
     batched = jax.jit(jax.vmap(residual, in_axes=(0, None)))
     return np.asarray((batched(local + steps, params) - batched(local - steps, params)).T / (2 * eps))
+
+
+@pytest.fixture(autouse=True, scope="module")
+def _release_compiled_kernels():
+    """Drop JAX's in-memory executables after each test module.
+
+    The clean-clone CI process crashed inside XLA (serializing a new
+    executable for the persistent cache) after about 65 tests that had
+    compiled many large kernels; later compiles in a module then read the
+    persistent cache instead of keeping every executable alive.
+    """
+    yield
+    import jax
+
+    jax.clear_caches()
