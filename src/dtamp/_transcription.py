@@ -284,18 +284,18 @@ class Problem:
         for lower, off in zip(positions, offsets, strict=True):
             target = np.full(lower.size, self.hessian_nnz, dtype=np.int32)
             target[lower] = inverse[off : off + int(lower.sum())]
-            targets.append(_to_device(target))
+            targets.append(jnp.asarray(target))
         self._scatter = tuple(
-            (_to_device(f.indices[::run].astype(np.int32)), target)
+            (jnp.asarray(f.indices[::run].astype(np.int32)), target)
             for f, run, target in zip(self.families, self._runs, targets, strict=True)
         )
         self._data = tuple(
             # The weight travels as an argument, not a baked constant, so a
             # solve with other objective weights reuses the compiled kernels.
             (
-                _to_device(f.indices.astype(np.int32)),
-                jax.tree_util.tree_map(_to_device, f.params),
-                _to_device(np.float64(f.weight)),
+                jnp.asarray(f.indices.astype(np.int32)),
+                jax.tree_util.tree_map(jnp.asarray, f.params),
+                jnp.asarray(np.float64(f.weight)),
             )
             for f in self.families
         )
@@ -330,7 +330,7 @@ class Problem:
         if self._compiled:
             return 0.0
         start = time.perf_counter()
-        x, penalty = _to_device(np.zeros(self.size)), _to_device(np.ones(2))
+        x, penalty = jnp.zeros(self.size), jnp.ones(2)
         loaded = _kernel_cache.load_or_export(
             self._kernel_key(),
             {
@@ -420,11 +420,6 @@ class Problem:
                 )
         details.sort(key=lambda d: -d["amount"])
         return details
-
-
-def _to_device(array: Any) -> jax.Array:
-    """A value on the default device (a copy, never an alias of a NumPy buffer)."""
-    return jnp.asarray(array)
 
 
 def _family_terms(residual, kind, weight, mode, x, penalty, idx, params):
