@@ -4,7 +4,8 @@ For each scene (chain_5 and the V-A scenes by default), in one process: build
 the problem with collisions on and off, compile, then time
 
 * ``linearize_ms``: one evaluation of residuals, Jacobians, J^T r and J^T J
-  (the bulk of a Gauss-Newton iteration), mean of 20;
+  (the bulk of a Gauss-Newton iteration) at the initial guess, mean of 20,
+  and ``linearize_at_solution_ms`` the same at the solution;
 * ``cost_ms``: one cost evaluation (the line search), mean of 20;
 * ``solve_s``, ``iterations``, ``status``: a steady-state solve (after a
   first solve that compiles), and ``per_iteration_ms`` = solve_s / iterations.
@@ -38,17 +39,20 @@ def measure(path: str, collisions: bool) -> dict:
     compile_s = problem.compile()
     x = initial_guess(problem)
     penalty = (scene.penalty.equality, scene.penalty.inequality)
-    start = time.perf_counter()
-    for _ in range(20):
-        problem.linearize(x, penalty)
-    linearize_ms = (time.perf_counter() - start) / 20 * 1000
-    start = time.perf_counter()
-    for _ in range(20):
-        problem.cost(x, penalty)
-    cost_ms = (time.perf_counter() - start) / 20 * 1000
     dtamp.solve(scene, problem=problem)
     result = dtamp.solve(scene, problem=problem)
     report = result.report
+
+    def mean_ms(fn, point) -> float:
+        start = time.perf_counter()
+        for _ in range(20):
+            fn(point, penalty)
+        return (time.perf_counter() - start) / 20 * 1000
+
+    linearize_ms, cost_ms = mean_ms(problem.linearize, x), mean_ms(problem.cost, x)
+    # Collision Jacobians are taken only where a pair is violated (an active
+    # set), so the linearization costs less near a solution than at the start.
+    linearize_solution_ms = mean_ms(problem.linearize, result.x)
     return {
         "scene": path,
         "collisions": collisions,
@@ -57,6 +61,7 @@ def measure(path: str, collisions: bool) -> dict:
         "hessian_nnz": problem.hessian_nnz,
         "compile_s": round(compile_s, 2),
         "linearize_ms": round(linearize_ms, 2),
+        "linearize_at_solution_ms": round(linearize_solution_ms, 2),
         "cost_ms": round(cost_ms, 2),
         "solve_s": round(report.solve_s, 3),
         "iterations": report.iterations,
@@ -77,7 +82,8 @@ def main() -> None:
             rows.append(row)
             print(
                 f"{path:32s} collisions {'on ' if collisions else 'off'} rows {row['rows']:6d} "
-                f"linearize {row['linearize_ms']:7.2f} ms  cost {row['cost_ms']:6.2f} ms  "
+                f"linearize {row['linearize_ms']:7.2f} / {row['linearize_at_solution_ms']:7.2f} ms  "
+                f"cost {row['cost_ms']:6.2f} ms  "
                 f"solve {row['solve_s']:6.2f} s  {row['iterations']:4d} it  {row['per_iteration_ms']:6.1f} ms/it  "
                 f"{row['status']}",
                 flush=True,

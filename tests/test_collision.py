@@ -26,6 +26,7 @@ from dtamp._robot import get_builtin_model
 from dtamp._rotations import rpy_to_matrix_np
 from dtamp._transcription import initial_guess
 from dtamp.check import check_collisions, check_result
+from dtamp.terms import collision as collision_terms
 
 from .conftest import finite_difference_jacobian
 
@@ -263,6 +264,38 @@ def test_collision_linearization_matches_finite_differences():
         "object_collision",
         "object_environment_collision",
     } <= seen
+
+
+def test_active_set_linearization_equals_the_full_one(monkeypatch):
+    """Differentiating only violated collision instances gives the same cost, J^T r and J^T J.
+
+    Checked at a point where few instances are violated (the active-set
+    branch) and one where most are (the branch that differentiates all).
+    """
+    scene = dtamp.load_scene(REPO / "scenes" / "paper" / "chain_1.yaml")
+    active = dtamp.build_problem(scene)
+    monkeypatch.setattr(collision_terms, "ACTIVE_FRACTION", None)
+    full = dtamp.build_problem(scene)
+    assert any(f.active_fraction for f in active.families)
+    assert not any(f.active_fraction for f in full.families)
+    rng = np.random.default_rng(5)
+    x0 = initial_guess(active)
+    branches = set()
+    for scale in (0.3, 1.0):
+        x = x0 + rng.normal(0.0, scale, x0.size)
+        for fam, (idx, params, _) in zip(active.families, active._data, strict=True):
+            if fam.active_fraction:
+                values = np.asarray(jax.vmap(fam.residual)(jnp.asarray(x)[idx], params))
+                count = int((values.min(axis=1) < 0).sum())
+                if count:
+                    branches.add(count <= np.ceil(fam.active_fraction * fam.instances))
+        cost_a, grad_a, hess_a, viol_a = active.linearize(x, (1e3, 1e6))
+        cost_f, grad_f, hess_f, viol_f = full.linearize(x, (1e3, 1e6))
+        np.testing.assert_allclose(cost_a, cost_f, rtol=1e-12)
+        np.testing.assert_allclose(grad_a, grad_f, rtol=1e-10, atol=1e-10 * np.abs(grad_f).max())
+        np.testing.assert_allclose(hess_a, hess_f, rtol=1e-10, atol=1e-10 * np.abs(hess_f).max())
+        assert viol_a == pytest.approx(viol_f)
+    assert branches == {True, False}
 
 
 def test_hand_pairs_switch_off_while_holding():

@@ -67,6 +67,12 @@ def test_every_family_jacobian_matches_finite_differences(table_problem):
             jac = np.asarray(jax.jit(jax.jacrev(fam.residual))(local, params))
             fd = finite_difference_jacobian(fam.residual, local, params)
             np.testing.assert_allclose(jac, fd, atol=2e-6, rtol=1e-5, err_msg=fam.name)
+            if fam.linearize is not None:
+                # A family's own linearization (the velocity constraint's
+                # per-robot blocks) must agree with autodiff of its residual.
+                value, custom = jax.jit(fam.linearize)(local, params)
+                np.testing.assert_allclose(np.asarray(value), np.asarray(fam.residual(local, params)), atol=1e-12)
+                np.testing.assert_allclose(np.asarray(custom), jac, atol=1e-9, rtol=1e-7, err_msg=fam.name)
     expected = {
         "position",
         "velocity",

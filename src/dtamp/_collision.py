@@ -117,6 +117,12 @@ def capsule_capsule_distance(a1: Vec3, b1: Vec3, r1: jax.Array, a2: Vec3, b2: Ve
     return _norm(a1 + s * (b1 - a1) - a2 - t * (b2 - a2)) - r1 - r2
 
 
+_PAIR_I = np.array([0, 0, 1])
+_PAIR_J = np.array([1, 2, 2])
+_PAIR_SIGNS = np.array([[-1.0, -1.0], [-1.0, 1.0], [1.0, -1.0], [1.0, 1.0]])
+_CORNER_SIGNS = np.array([[a, b, c] for a in (-1.0, 1.0) for b in (-1.0, 1.0) for c in (-1.0, 1.0)])
+
+
 def segment_box_parameter(a: Vec3, b: Vec3, rotation: Float[Array, "3 3"], center: Vec3, half: Vec3) -> jax.Array:
     """The point ``a + t (b - a)`` of a segment deepest in (or nearest to) a box.
 
@@ -132,30 +138,27 @@ def segment_box_parameter(a: Vec3, b: Vec3, rotation: Float[Array, "3 3"], cente
     tiny = 1e-12
 
     def safe_div(num, den):
-        return jnp.where(jnp.abs(den) > tiny, num / jnp.where(jnp.abs(den) > tiny, den, 1.0), 0.0)
+        ok = jnp.abs(den) > tiny
+        return jnp.where(ok, num / jnp.where(ok, den, 1.0), 0.0)
 
-    candidates = [jnp.zeros(()), jnp.ones(())]
-    for i in range(3):
-        # The face planes, and the mid plane where |p_i| has its kink.
-        for offset in (-half[i], half[i], 0.0):
-            candidates.append(safe_div(offset - origin[i], direction[i]))
-    for i, j in ((0, 1), (0, 2), (1, 2)):
-        for si in (-1.0, 1.0):
-            for sj in (-1.0, 1.0):
-                # Medial plane: si p_i - h_i = sj p_j - h_j.
-                num = half[i] - half[j] - si * origin[i] + sj * origin[j]
-                candidates.append(safe_div(num, si * direction[i] - sj * direction[j]))
-                # Nearest to the edge (si h_i, sj h_j): minimise sum (s p - h)^2.
-                num = si * half[i] * direction[i] + sj * half[j] * direction[j]
-                num = num - origin[i] * direction[i] - origin[j] * direction[j]
-                candidates.append(safe_div(num, direction[i] ** 2 + direction[j] ** 2))
-    for si in (-1.0, 1.0):
-        for sj in (-1.0, 1.0):
-            for sk in (-1.0, 1.0):
-                signs = jnp.array([si, sj, sk])
-                num = jnp.sum(signs * half * direction - origin * direction)
-                candidates.append(safe_div(num, jnp.sum(direction**2)))
-    t = jnp.clip(jnp.stack(candidates), 0.0, 1.0)
+    # Written as a few array operations, not 43 scalar expressions: the same
+    # candidates, but a much smaller program to compile and differentiate.
+    # The face planes, and the mid plane where |p_i| has its kink.
+    offsets = jnp.stack([-half, half, jnp.zeros(3)], axis=1)  # [3, 3]
+    planes = safe_div(offsets - origin[:, None], direction[:, None]).reshape(-1)
+    # Pairs of axes (i, j) with signs (si, sj): medial planes
+    # si p_i - h_i = sj p_j - h_j, and the points nearest to the edges
+    # (si h_i, sj h_j), minimising sum (s p - h)^2 over those two axes.
+    i, j = _PAIR_I, _PAIR_J
+    si, sj = _PAIR_SIGNS[:, 0][None, :], _PAIR_SIGNS[:, 1][None, :]  # [1, 4]
+    hi, hj, oi, oj = half[i][:, None], half[j][:, None], origin[i][:, None], origin[j][:, None]
+    di, dj = direction[i][:, None], direction[j][:, None]
+    medial = safe_div(hi - hj - si * oi + sj * oj, si * di - sj * dj).reshape(-1)
+    edges = safe_div(si * hi * di + sj * hj * dj - oi * di - oj * dj, di**2 + dj**2).reshape(-1)
+    # Nearest to each corner.
+    corners = safe_div(_CORNER_SIGNS @ (half * direction) - origin @ direction, jnp.sum(direction**2))
+    candidates = jnp.concatenate([jnp.array([0.0, 1.0]), planes, medial, edges, corners])
+    t = jnp.clip(candidates, 0.0, 1.0)
     points = origin[None, :] + t[:, None] * direction[None, :]
     q = jnp.abs(points) - half[None, :]
     values = _norm(jnp.maximum(q, 0.0)) + jnp.minimum(jnp.max(q, axis=1), 0.0)

@@ -89,6 +89,12 @@ class ResidualFamily:
     #: autodiff of the whole residual (a family that knows its structure,
     #: such as collisions, chains small Jacobians itself).
     linearize: Callable[[jax.Array, Any], tuple[jax.Array, jax.Array]] | None = None
+    #: For inequality families whose instances are mostly satisfied (collision
+    #: pairs far apart): differentiate only the instances with a violated row,
+    #: in chunks of this fraction of all instances (usually one chunk). Exact,
+    #: since a satisfied inequality contributes nothing to the cubic penalty,
+    #: its gradient or J^T J.
+    active_fraction: float | None = None
 
     @property
     def instances(self) -> int:
@@ -286,7 +292,7 @@ class Problem:
             target[lower] = inverse[off : off + int(lower.sum())]
             targets.append(jnp.asarray(target))
         self._scatter = tuple(
-            (jnp.asarray(f.indices[::run].astype(np.int32)), target)
+            (jnp.asarray(f.indices[::run].astype(np.int32)), target.reshape(f.instances // run, -1))
             for f, run, target in zip(self.families, self._runs, targets, strict=True)
         )
         self._data = tuple(
@@ -300,7 +306,10 @@ class Problem:
             for f in self.families
         )
         self._rows_per_instance = {id(f): self._family_rows(f) for f in self.families}
-        self._spec = tuple((f.residual, f.kind, f.linearize or self._jacobian_mode(f)) for f in self.families)
+        self._spec = tuple(
+            (f.residual, f.kind, f.linearize or self._jacobian_mode(f), _active_capacity(f), run)
+            for f, run in zip(self.families, self._runs, strict=True)
+        )
         self.rows = int(sum(f.instances * self._rows_per_instance[id(f)] for f in self.families))
 
     def _jacobian_mode(self, fam: ResidualFamily) -> str:
@@ -371,6 +380,7 @@ class Problem:
                     fam.name,
                     fam.kind,
                     fam.key,
+                    fam.active_fraction,
                     tuple(idx.shape),
                     str(jax.tree_util.tree_structure(params)),
                     leaves,
@@ -448,22 +458,80 @@ def _family_terms(residual, kind, weight, mode, x, penalty, idx, params):
     return value, r, dr[..., None] * jac
 
 
+def _active_capacity(family: ResidualFamily) -> int:
+    """Instances per chunk of a family's active-set linearization (0: no active set)."""
+    if family.active_fraction is None or family.kind != "inequality":
+        return 0
+    capacity = int(np.ceil(family.active_fraction * family.instances))
+    return capacity if capacity < family.instances else 0
+
+
+def _accumulate(terms, grad, hess, run_idx, target):
+    """Add one family's J^T r and J^T J blocks; rows of runs of instances are stacked first."""
+    _value, r, jac = terms
+    runs, local = run_idx.shape
+    r = r.reshape(runs, -1)
+    jac = jac.reshape(runs, -1, local)
+    grad = grad.at[run_idx].add(jnp.einsum("im,iml->il", r, jac))
+    # Entries above the diagonal go to index nnz, which the scatter drops.
+    blocks = jnp.einsum("iml,imk->ilk", jac, jac).reshape(-1)
+    hess = hess.at[target.reshape(-1)].add(blocks, mode="drop")
+    return jnp.sum(r * r), grad, hess
+
+
+def _active_set_terms(residual, kind, weight, mode, capacity, run, x, penalty, idx, params, grad, hess, scatter):
+    """Linearize only the instances with a violated row, ``capacity`` at a time.
+
+    Usually one chunk holds them all; a loop rather than a second branch
+    that differentiates every instance keeps one copy of the Jacobian code
+    in the compiled kernel (a ``lax.cond`` with both took minutes to compile
+    for the V-A scenes).
+    """
+    _, target = scatter
+    value = jax.vmap(residual)(x[idx], params)
+    violated = jnp.any(value < 0.0, axis=1)
+    count = jnp.sum(violated)
+    instances = idx.shape[0]
+    chunks = -(-instances // capacity)
+    # Violated instances first, padded to whole chunks with instance 0.
+    order = jnp.nonzero(violated, size=chunks * capacity, fill_value=0)[0]
+
+    def chunk(state):
+        c, cost, grad, hess = state
+        active = jax.lax.dynamic_slice(order, (c * capacity,), (capacity,))
+        valid = (c * capacity + jnp.arange(capacity) < count)[:, None]
+        sub = jax.tree_util.tree_map(lambda a: a[active], params)
+        _, r, jac = _family_terms(residual, kind, weight, mode, x, penalty, idx[active], sub)
+        r, jac = jnp.where(valid, r, 0.0), jnp.where(valid[:, :, None], jac, 0.0)
+        grad = grad.at[idx[active]].add(jnp.einsum("im,iml->il", r, jac))
+        blocks = jnp.einsum("iml,imk->ilk", jac, jac).reshape(capacity, -1)
+        hess = hess.at[target[active // run]].add(blocks, mode="drop")
+        return c + 1, cost + jnp.sum(r * r), grad, hess
+
+    state = (jnp.zeros((), jnp.int32), jnp.zeros(()), grad, hess)
+    _, cost, grad, hess = jax.lax.while_loop(lambda s: s[0] * capacity < count, chunk, state)
+    return cost, grad, hess, jnp.max(jnp.maximum(0.0, -value))
+
+
 def _linearize_impl(spec, x, penalty, data, scatter, size, nnz):
     cost = jnp.zeros(())
     grad = jnp.zeros(size)
     hess = jnp.zeros(nnz)
     raw = []
-    for (residual, kind, mode), (idx, params, weight), (run_idx, target) in zip(spec, data, scatter, strict=True):
-        value, r, jac = _family_terms(residual, kind, weight, mode, x, penalty, idx, params)
-        cost = cost + jnp.sum(r * r)
-        # Stack the rows of each run of instances that share their variables.
-        runs, local = run_idx.shape
-        r = r.reshape(runs, -1)
-        jac = jac.reshape(runs, -1, local)
-        grad = grad.at[run_idx].add(jnp.einsum("im,iml->il", r, jac))
-        # Entries above the diagonal go to index nnz, which the scatter drops.
-        blocks = jnp.einsum("iml,imk->ilk", jac, jac).reshape(-1)
-        hess = hess.at[target].add(blocks, mode="drop")
+    for (residual, kind, mode, capacity, run), (idx, params, weight), (run_idx, target) in zip(
+        spec, data, scatter, strict=True
+    ):
+        if capacity:
+            part, grad, hess, violation = _active_set_terms(
+                residual, kind, weight, mode, capacity, run, x, penalty, idx, params, grad, hess, (run_idx, target)
+            )
+            cost = cost + part
+            raw.append(violation)
+            continue
+        terms = _family_terms(residual, kind, weight, mode, x, penalty, idx, params)
+        part, grad, hess = _accumulate(terms, grad, hess, run_idx, target)
+        cost = cost + part
+        value = terms[0]
         if kind == "equality":
             raw.append(jnp.max(jnp.abs(value)))
         elif kind == "inequality":
@@ -476,7 +544,7 @@ def _linearize_impl(spec, x, penalty, data, scatter, size, nnz):
 def _cost_impl(spec, x, penalty, data):
     total = jnp.zeros(())
     objective = jnp.zeros(())
-    for (residual, kind, _mode), (idx, params, weight) in zip(spec, data, strict=True):
+    for (residual, kind, *_), (idx, params, weight) in zip(spec, data, strict=True):
         value = jax.vmap(residual)(x[idx], params)
         if kind == "objective":
             part = weight * jnp.sum(value * value)

@@ -168,11 +168,11 @@ def _pair_linearization(pairs: _Pairs, geometry: jax.Array, geometry_jac: jax.Ar
     """Distances and their Jacobian with respect to the gathered variables.
 
     Each pair's gradient with respect to the few geometry values it reads is
-    scattered into a dense [rows, geometry] matrix, which one small matrix
-    product chains with d geometry / d variables.
+    chained with the rows of d geometry / d variables it gathers (a gather
+    and a small batched product; a scatter into a dense sensitivity matrix
+    was several times slower on the CPU).
     """
-    values, sensitivity = [], jnp.zeros((pairs.rows, geometry.shape[0]))
-    row = 0
+    values, jacs = [], []
     for kernel, gather in pairs.gathers.items():
         fn = _KERNELS[kernel]
 
@@ -183,20 +183,21 @@ def _pair_linearization(pairs: _Pairs, geometry: jax.Array, geometry_jac: jax.Ar
         grad, value = jax.vmap(jax.jacrev(with_aux, has_aux=True))(
             geometry[gather], jnp.asarray(pairs.constants[kernel])
         )
-        count, per, width = grad.shape
-        rows = row + np.arange(count * per).reshape(count, per)
-        sensitivity = sensitivity.at[
-            np.broadcast_to(rows[:, :, None], (count, per, width)),
-            np.broadcast_to(gather[:, None, :], (count, per, width)),
-        ].add(grad)
+        jacs.append(jnp.einsum("cpg,cgv->cpv", grad, geometry_jac[gather]).reshape(-1, geometry_jac.shape[1]))
         values.append(value.reshape(-1))
-        row += count * per
-    return jnp.concatenate(values), sensitivity @ geometry_jac
+    return jnp.concatenate(values), jnp.concatenate(jacs, axis=0)
 
 
 # ---------------------------------------------------------------------------
 # The family builder.
 
+
+#: Robot collision instances (sample times) are mostly clear of contact: only those
+#: with a pair closer than its margin are differentiated, while they number at
+#: most this fraction of the family (all instances otherwise). Measured on
+#: wall.yaml and chain_5: on average 1-17% of a robot family's instances are
+#: violated during a solve, at most 78% in the first iterations of wall.yaml.
+ACTIVE_FRACTION = 0.125
 
 #: A robot's hand may touch an object from this weight on (fully from 1/2,
 #: the weight of holding); ``dtamp check`` exempts the hand from the same one.
@@ -426,6 +427,7 @@ class _Builder:
         params: dict,
         segments: list[int] | None = None,
         switch_weights: int = 0,
+        active_set: bool = True,
     ) -> list[ResidualFamily]:
         if not len(pairs):
             return []
@@ -451,6 +453,9 @@ class _Builder:
                 times=np.array(times),
                 key=repr((key, margin, len(self.scene.obstacles), self.floor, tuple(self.samples))),
                 linearize=spec.linearize,
+                # Object-object and object-environment rows are cheap, and a
+                # resting object touches its surface: no active set for them.
+                active_fraction=ACTIVE_FRACTION if active_set else None,
             )
         ]
 
@@ -597,6 +602,7 @@ class _Builder:
             obj.name,
             key=("object_environment", tuple(obj.size)),
             params=self._obstacle_params(),
+            active_set=False,
         )
 
     def object_pair_family(self, j1: int, j2: int) -> list[ResidualFamily]:
@@ -615,6 +621,7 @@ class _Builder:
             f"{o1.name}/{o2.name}",
             key=("objects", tuple(o1.size), tuple(o2.size)),
             params={},
+            active_set=False,
         )
 
 

@@ -17,6 +17,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from dtamp import _hermite
 from dtamp._scene import ObjectSpec
 from dtamp._transcription import CONSTRAINT_POINTS, ResidualFamily, TranscriptionContext, register_term
 from dtamp.terms._common import (
@@ -152,34 +153,76 @@ def _velocity_family(ctx: TranscriptionContext) -> ResidualFamily:
     angles = orientation_angles(orientations)
     group_sizes = tuple((len(g.robots), 4 * g.dof + 3 + orientations) for g in groups)
 
-    def residual(local, p):
-        pose, pose_rate, _ = spline_point(local[:24], 6, p["s"], h)
-        _, object_rate = feature_rate(object_frame, pose, pose_rate)
-        carried = jnp.zeros(9)
+    def object_rate(segment, p):
+        pose, pose_rate, _ = spline_point(segment, 6, p["s"], h)
+        return feature_rate(object_frame, pose, pose_rate)[1]
+
+    def carried_rate(q, qd, grasp, mount, p, model):
+        """What one robot contributes to the object's rate: w * d/dt of the grasped frame.
+
+        ``grasp`` is ``[w, delta, theta, gamma_1..K]``.
+        """
+        weight, delta, theta = grasp[0], grasp[1], grasp[2]
+
+        def for_angle(angle):
+            object_in_ee = invert(grasp_in_object(delta, theta + angle, p["axes"]))
+            fk = model.forward_kinematics_frame
+            return feature_rate(lambda v: compose(fk(v, mount), object_in_ee), q, qd)[1]
+
+        if not orientations:
+            return weight * for_angle(0.0)
+        # The object moves with the grasp orientations in the proportions gamma_k.
+        rates = jax.vmap(for_angle)(jnp.asarray(angles))
+        return weight * (grasp[3:] @ rates)
+
+    def robot_blocks(local, p):
         offset = 24
         for group, (count, width), mounts in zip(groups, group_sizes, p["mounts"], strict=True):
-            block = local[offset : offset + count * width].reshape(count, width)
+            yield group, local[offset : offset + count * width].reshape(count, width), mounts
             offset += count * width
+
+    def residual(local, p):
+        carried = jnp.zeros(9)
+        for group, block, mounts in robot_blocks(local, p):
+            dof = group.dof
+
+            def rate(row, mount, dof=dof, model=group.model):
+                q, qd, _ = spline_point(row[: 4 * dof], dof, p["s"], h)
+                return carried_rate(q, qd, row[4 * dof :], mount, p, model)
+
+            carried = carried + jnp.sum(jax.vmap(rate)(block, mounts), axis=0)
+        return object_rate(local[:24], p) - carried
+
+    def linearize(local, p):
+        # Each robot's term reads only its own segment and grasp, and its
+        # segment only through q and dq/dt, which are linear in the node
+        # rows: differentiate with respect to (q, dq/dt, grasp) and chain
+        # with the Hermite weights, block by block.
+        jac = jax.jacrev(lambda v: object_rate(v, p))(local[:24])
+        value = object_rate(local[:24], p)
+        blocks = [jac]
+        wv, wd, _ = _hermite.basis(p["s"], xp=jnp)
+        scale = jnp.array([1.0, h, 1.0, h])
+        value_weights, rate_weights = wv * scale, wd * scale / h
+        for group, block, mounts in robot_blocks(local, p):
             dof, model = group.dof, group.model
 
-            def robot_rate(row, mount, dof=dof, model=model):
-                q, qd, _ = spline_point(row[: 4 * dof], dof, p["s"], h)
-                base = 4 * dof
-                weight, delta, theta = row[base], row[base + 1], row[base + 2]
+            def one(row, mount, dof=dof, model=model):
+                nodes = row[: 4 * dof].reshape(4, dof)
+                q, qd = value_weights @ nodes, rate_weights @ nodes
 
-                def carried_rate(angle):
-                    object_in_ee = invert(grasp_in_object(delta, theta + angle, p["axes"]))
-                    fk = model.forward_kinematics_frame
-                    return feature_rate(lambda v: compose(fk(v, mount), object_in_ee), q, qd)[1]
+                def both(q, qd, grasp):
+                    out = carried_rate(q, qd, grasp, mount, p, model)
+                    return out, out
 
-                if not orientations:
-                    return weight * carried_rate(0.0)
-                # The object moves with the grasp orientations in the proportions gamma_k.
-                rates = jax.vmap(carried_rate)(jnp.asarray(angles))
-                return weight * (row[base + 3 :] @ rates)
+                (dq, dqd, dgrasp), rate = jax.jacfwd(both, argnums=(0, 1, 2), has_aux=True)(q, qd, row[4 * dof :])
+                dnodes = dq[:, None, :] * value_weights[None, :, None] + dqd[:, None, :] * rate_weights[None, :, None]
+                return rate, jnp.concatenate([dnodes.reshape(9, 4 * dof), dgrasp], axis=1)
 
-            carried = carried + jnp.sum(jax.vmap(robot_rate)(block, mounts), axis=0)
-        return object_rate - carried
+            rates, jacs = jax.vmap(one)(block, mounts)
+            value = value - jnp.sum(rates, axis=0)
+            blocks.append(-jnp.transpose(jacs, (1, 0, 2)).reshape(9, -1))
+        return value, jnp.concatenate(blocks, axis=1)
 
     indices, subjects, times = [], [], []
     params: dict = {"s": [], "axes": [], "mounts": tuple([] for _ in groups)}
@@ -214,4 +257,5 @@ def _velocity_family(ctx: TranscriptionContext) -> ResidualFamily:
         subjects=tuple(subjects),
         times=np.array(times),
         key=f"orientations={orientations}",
+        linearize=linearize,
     )
