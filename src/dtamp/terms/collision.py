@@ -35,7 +35,9 @@ whole residual: forward-mode autodiff of each body's world geometry (capsule
 end points, box poses) over its own variables, times the gradient of each
 pair's distance with respect to the few geometry values it reads. That is
 one geometry Jacobian per instance instead of one pass through every pair
-per variable.
+per variable. Only the sample times with a violated pair are differentiated
+(``ACTIVE_FRACTION``; exact, since satisfied rows add nothing to the cubic
+penalty).
 """
 
 from __future__ import annotations
