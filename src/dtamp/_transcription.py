@@ -489,7 +489,8 @@ def _active_set_terms(residual, kind, weight, mode, capacity, run, x, penalty, i
     """
     _, target = scatter
     value = jax.vmap(residual)(x[idx], params)
-    violated = jnp.any(value < 0.0, axis=1)
+    # A non-finite row counts as violated, so that it reaches the cost as before.
+    violated = jnp.any(~(value >= 0.0), axis=1)
     count = jnp.sum(violated)
     instances = idx.shape[0]
     chunks = -(-instances // capacity)
