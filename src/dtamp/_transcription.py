@@ -479,7 +479,7 @@ def _accumulate(terms, grad, hess, run_idx, target):
     return jnp.sum(r * r), grad, hess
 
 
-def _active_set_terms(residual, kind, weight, mode, capacity, run, x, penalty, idx, params, grad, hess, scatter):
+def _active_set_terms(residual, kind, weight, mode, capacity, run, x, penalty, idx, params, grad, hess, target):
     """Linearize only the instances with a violated row, ``capacity`` at a time.
 
     Usually one chunk holds them all; a loop rather than a second branch
@@ -487,7 +487,6 @@ def _active_set_terms(residual, kind, weight, mode, capacity, run, x, penalty, i
     in the compiled kernel (a ``lax.cond`` with both took minutes to compile
     for the V-A scenes).
     """
-    _, target = scatter
     value = jax.vmap(residual)(x[idx], params)
     # A non-finite row counts as violated, so that it reaches the cost as before.
     violated = jnp.any(~(value >= 0.0), axis=1)
@@ -502,12 +501,11 @@ def _active_set_terms(residual, kind, weight, mode, capacity, run, x, penalty, i
         active = jax.lax.dynamic_slice(order, (c * capacity,), (capacity,))
         valid = (c * capacity + jnp.arange(capacity) < count)[:, None]
         sub = jax.tree_util.tree_map(lambda a: a[active], params)
-        _, r, jac = _family_terms(residual, kind, weight, mode, x, penalty, idx[active], sub)
+        chunk_value, r, jac = _family_terms(residual, kind, weight, mode, x, penalty, idx[active], sub)
         r, jac = jnp.where(valid, r, 0.0), jnp.where(valid[:, :, None], jac, 0.0)
-        grad = grad.at[idx[active]].add(jnp.einsum("im,iml->il", r, jac))
-        blocks = jnp.einsum("iml,imk->ilk", jac, jac).reshape(capacity, -1)
-        hess = hess.at[target[active // run]].add(blocks, mode="drop")
-        return c + 1, cost + jnp.sum(r * r), grad, hess
+        # Each active instance is a run of its own, with its run's targets.
+        part, grad, hess = _accumulate((chunk_value, r, jac), grad, hess, idx[active], target[active // run])
+        return c + 1, cost + part, grad, hess
 
     state = (jnp.zeros((), jnp.int32), jnp.zeros(()), grad, hess)
     _, cost, grad, hess = jax.lax.while_loop(lambda s: s[0] * capacity < count, chunk, state)
@@ -524,7 +522,7 @@ def _linearize_impl(spec, x, penalty, data, scatter, size, nnz):
     ):
         if capacity:
             part, grad, hess, violation = _active_set_terms(
-                residual, kind, weight, mode, capacity, run, x, penalty, idx, params, grad, hess, (run_idx, target)
+                residual, kind, weight, mode, capacity, run, x, penalty, idx, params, grad, hess, target
             )
             cost = cost + part
             raw.append(violation)

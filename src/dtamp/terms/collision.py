@@ -130,7 +130,6 @@ class _Pairs:
     gathers: dict[str, np.ndarray]  # kernel -> [P, k] indices into G
     constants: dict[str, np.ndarray]  # kernel -> [P, c]
     switched: np.ndarray  # per row: multiplied by the hand switch
-    rows: int
 
 
 class _PairsBuilder:
@@ -142,7 +141,6 @@ class _PairsBuilder:
 
     def build(self) -> _Pairs:
         gathers, constants, switched = {}, {}, []
-        rows = 0
         for kernel, items in self.items.items():
             if not items:
                 continue
@@ -151,8 +149,7 @@ class _PairsBuilder:
             per = 2 if kernel == "cf" else 1
             for _, _, s in items:
                 switched.extend([s] * per)
-            rows += per * len(items)
-        return _Pairs(gathers, constants, np.array(switched, dtype=bool), rows)
+        return _Pairs(gathers, constants, np.array(switched, dtype=bool))
 
     def __len__(self) -> int:
         return sum(len(v) for v in self.items.values())

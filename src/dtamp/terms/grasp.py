@@ -193,13 +193,21 @@ def _velocity_family(ctx: TranscriptionContext) -> ResidualFamily:
             carried = carried + jnp.sum(jax.vmap(rate)(block, mounts), axis=0)
         return object_rate(local[:24], p) - carried
 
+    def with_value(fn):
+        """``fn`` returning its value twice: the auxiliary output of a Jacobian."""
+
+        def both(*args):
+            value = fn(*args)
+            return value, value
+
+        return both
+
     def linearize(local, p):
         # Each robot's term reads only its own segment and grasp, and its
         # segment only through q and dq/dt, which are linear in the node
         # rows: differentiate with respect to (q, dq/dt, grasp) and chain
         # with the Hermite weights, block by block.
-        jac = jax.jacrev(lambda v: object_rate(v, p))(local[:24])
-        value = object_rate(local[:24], p)
+        jac, value = jax.jacrev(with_value(object_rate), has_aux=True)(local[:24], p)
         blocks = [jac]
         wv, wd, _ = _hermite.basis(p["s"], xp=jnp)
         scale = jnp.array([1.0, h, 1.0, h])
@@ -211,11 +219,9 @@ def _velocity_family(ctx: TranscriptionContext) -> ResidualFamily:
                 nodes = row[: 4 * dof].reshape(4, dof)
                 q, qd = value_weights @ nodes, rate_weights @ nodes
 
-                def both(q, qd, grasp):
-                    out = carried_rate(q, qd, grasp, mount, p, model)
-                    return out, out
-
-                (dq, dqd, dgrasp), rate = jax.jacfwd(both, argnums=(0, 1, 2), has_aux=True)(q, qd, row[4 * dof :])
+                (dq, dqd, dgrasp), rate = jax.jacfwd(with_value(carried_rate), argnums=(0, 1, 2), has_aux=True)(
+                    q, qd, row[4 * dof :], mount, p, model
+                )
                 dnodes = dq[:, None, :] * value_weights[None, :, None] + dqd[:, None, :] * rate_weights[None, :, None]
                 return rate, jnp.concatenate([dnodes.reshape(9, 4 * dof), dgrasp], axis=1)
 
