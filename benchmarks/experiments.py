@@ -30,6 +30,8 @@ EXPERIMENTS = {
     "slow_handover": ("slow_handover.yaml", [], None),
     "two_blocks": ("two_blocks.yaml", [], None),
     "two_blocks_fa": ("two_blocks.yaml", ["objective.object_acceleration=1.0"], "two_blocks"),
+    # The same objective from the scene's own initialization, not continued.
+    "two_blocks_fa_scratch": ("two_blocks.yaml", ["objective.object_acceleration=1.0"], None),
     "reorient": ("reorient.yaml", [], None),
     "three_blocks": ("three_blocks.yaml", [], None),
     "drawer": ("drawer.yaml", [], None),

@@ -86,6 +86,33 @@ def test_warm_start_continues_with_object_accelerations(solved, tmp_path, capsys
         assert after < 0.95 * before, (k, before, after)
 
 
+def _windows(result: dtamp.Result) -> dict[str, tuple[float, float]]:
+    picks = {e.object: e.t for e in result.events if e.type == "pick"}
+    places = {e.object: e.t for e in result.events if e.type == "place"}
+    return {name: (picks[name], places[name]) for name in picks}
+
+
+def test_object_accelerations_in_the_objective_change_the_schedule(solved):
+    """Fig. 4: with f_a(p_j) in the objective from the start, block_2 gets a longer window.
+
+    Continued from the first solution (the test above) the windows stay where
+    they were; solved with the new objective they differ, and the plan found
+    is better for that objective than the continuation's.
+    """
+    first, _ = solved("two_blocks")
+    scene = dtamp.load_scene(SCENES / "paper" / "two_blocks.yaml", overrides=["objective.object_acceleration=1.0"])
+    with_accelerations = dtamp.solve(scene)
+    assert with_accelerations.converged
+    before, after = _windows(first), _windows(with_accelerations)
+    assert set(before) == set(after) == {"block_1", "block_2"}
+    assert before != after, before
+    # The block that moved fastest gets more time: its window grows.
+    assert after["block_2"][1] - after["block_2"][0] > before["block_2"][1] - before["block_2"][0]
+    continued = dtamp.solve(scene, initial=first.x, problem=with_accelerations.problem)
+    assert continued.converged and _windows(continued) == before
+    assert with_accelerations.report.objective < 0.8 * continued.report.objective
+
+
 def _acceleration_integral(data, obj: int) -> float:
     t = np.array(data["t"])
     position = np.array(data["objects"][obj]["pose"])[:, :3]
