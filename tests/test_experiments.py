@@ -324,3 +324,26 @@ def test_the_wall_decides_who_carries_the_block(solved, scene_name, first_picker
     report = check_result(folder)
     assert report.ok, report.describe()
     assert report.worst["collision"] <= 5e-3
+
+
+def test_three_blocks_four_arms(solved):
+    """V-B: every block at its goal, handed from a near arm to a far arm, no robot holding two at once."""
+    result, folder = solved("three_blocks")
+    assert result.converged, result.report.status
+    data = _load(folder)
+    for obj in data["objects"]:
+        final = np.array(obj["pose"][-1])
+        assert np.linalg.norm(final[:3] - np.array(obj["goal"][:3])) < 2e-3, obj["name"]
+    robots = [r["name"] for r in data["robots"]]
+    for robot in robots:
+        held = np.array([data["weights"][f"{robot}/{obj['name']}"] for obj in data["objects"]])
+        assert held.sum(axis=0).max() <= 1.0 + 2e-3, robot
+        assert ((held >= 0.5).sum(axis=0) <= 1).all(), robot
+    # The start area is reached only by ur5_1 / ur5_2 and the goal area only by ur5_3 / ur5_4.
+    for name in ("block_1", "block_2", "block_3"):
+        events = [e for e in result.events if e.object == name]
+        assert events[0].type == "pick" and events[0].robot in ("ur5_1", "ur5_2"), events
+        assert events[-1].type == "place" and events[-1].robot in ("ur5_3", "ur5_4"), events
+        assert any(e.type == "handover" for e in events), events
+    report = check_result(folder)
+    assert report.ok, report.describe()

@@ -151,6 +151,7 @@ CASES = [
     ("weight rate lower >= 0", _set(["weight_rate"], {"upper": 0.5, "lower": 0.1}), "weight_rate.lower", "must be < 0"),
     ("weight rate upper missing", _set(["weight_rate"], {"lower": -0.5}), "weight_rate.upper", "missing required"),
     ("unknown object_init", _set(["solver"], {"object_init": "random"}), "solver.object_init", "'windows'"),
+    ("unknown weight_init", _set(["solver"], {"weight_init": "random"}), "solver.weight_init", "'reach'"),
 ]
 
 

@@ -147,3 +147,45 @@ def test_orientation_residual_smooth_through_half_turn(table_problem):
     assert second_difference < 1e-4
     jac = jax.jacrev(fam.residual)(jnp.zeros(12).at[3].set(np.pi), params)
     assert np.all(np.isfinite(np.asarray(jac)))
+
+
+def test_workspace_points_are_forward_kinematics_at_joint_values_within_limits():
+    from dtamp._robot import get_builtin_model
+
+    model = get_builtin_model("ur5")
+    points = model.workspace_points(count=64, seed=3)
+    rng = np.random.default_rng(3)
+    q = rng.uniform(model.lower, model.upper, size=(64, model.dof))
+    for k in (0, 17, 63):
+        _, position = model.forward_kinematics_frame(q[k], np.eye(4), xp=np)
+        np.testing.assert_allclose(points[k], position, atol=1e-12)
+    # A UR5 reaches less than its summed link lengths, and never its own base axis far below.
+    assert np.linalg.norm(points, axis=1).max() < model.reach()
+
+
+def test_reach_weight_initialization_gives_each_segment_to_the_arms_that_reach_it():
+    """``solver.weight_init: reach`` on chain_2: the block starts by ur5_1 and ends by ur5_2."""
+    scene = dtamp.load_scene(SCENES / "paper" / "chain_2.yaml", overrides=["solver.weight_init=reach"])
+    problem = dtamp.build_problem(scene)
+    weights = initial_guess(problem)[problem.layout.weight][:, 0]  # [robot, segment]
+    uniform = initial_guess(dtamp.build_problem(dtamp.load_scene(SCENES / "paper" / "chain_2.yaml")))
+    assert np.allclose(uniform[problem.layout.weight], 0.5)
+    # The block moves in every segment of the linear initialization: it is shared out in full.
+    np.testing.assert_allclose(weights.sum(axis=0), 1.0, atol=1e-12)
+    assert weights.min() >= 0.0
+    # Near the start only the first arm reaches it, near the goal only the second.
+    assert weights[0, 0] == 1.0 and weights[1, 0] == 0.0
+    assert weights[1, -1] == 1.0 and weights[0, -1] == 0.0
+    # In between the share moves from the first arm to the second.
+    assert (np.diff(weights[1]) >= -1e-12).all()
+
+
+def test_reach_weight_initialization_leaves_resting_objects_unheld():
+    scene = dtamp.load_scene(SCENES / "paper" / "two_blocks.yaml", overrides=["solver.weight_init=reach"])
+    problem = dtamp.build_problem(scene)
+    x = initial_guess(problem)
+    weights = x[problem.layout.weight][0]  # [object, segment]
+    moving = np.linalg.norm(np.diff(x[problem.layout.pose][:, :, :3], axis=1), axis=2) > 1e-9
+    assert moving.any() and (~moving).any()
+    np.testing.assert_allclose(weights[~moving], 0.0)
+    np.testing.assert_allclose(weights[moving], 1.0)  # one robot, one moving block per segment

@@ -38,6 +38,10 @@ surfaces:
 # 0.9 m two UR5s at rest come within 1 cm of each other (measured).
 solver:
   object_init: windows
+  # Each block's weights start with the arms that can reach it in each
+  # segment of its window (uniform weights of 1/4 collapse where the arms
+  # cannot follow their blocks, and the solve stalls with 2.8 cm violations).
+  weight_init: reach
   warmup_iterations: 10
   # The weights may move during the warm-up: frozen at 1/4 they collapse to
   # zero in the full solve (measured).

@@ -213,12 +213,23 @@ class RobotModel:
             if not np.allclose(origin[:3, :3], np.eye(3)):
                 rot = rot @ xp.asarray(origin[:3, :3])
             axis = self.joint_axes[k]
+            # q[..., k]: one configuration, or (numpy) a batch of them [B, n].
             if joint_type == "prismatic":
-                pos = pos + (rot @ xp.asarray(axis)) * q[k]
+                pos = pos + (rot @ xp.asarray(axis)) * q[..., k, None]
             else:
-                rot = _rotate_about(rot, axis, q[k], xp)
+                rot = _rotate_about(rot, axis, q[..., k], xp)
             frames.append((rot, pos))
         return frames
+
+    def workspace_points(self, count: int = 50000, seed: int = 0) -> np.ndarray:
+        """[count, 3] end-effector positions, in the root frame, at random joint values.
+
+        Joint values are drawn uniformly within the limits (a fixed seed, so
+        the result is deterministic). A cloud of reachable points, used to
+        tell which robots can reach an object when the association weights
+        are initialized (``solver.weight_init: reach``).
+        """
+        return _workspace_points(self, count, seed)
 
     def body_reach(self) -> np.ndarray:
         """[n + 1] upper bounds on the distance of each body's origin from the root."""
@@ -311,7 +322,18 @@ def _fixed_joint_element(name: str, parent: str, child: str, transform: np.ndarr
 def _rotate_about(rot: Any, axis: np.ndarray, angle: Any, xp: Any = jnp) -> Any:
     """``rot @ R(axis, angle)`` for a constant unit axis (Rodrigues, constant K)."""
     k = np.array([[0.0, -axis[2], axis[1]], [axis[2], 0.0, -axis[0]], [-axis[1], axis[0], 0.0]])
+    angle = angle[..., None, None]
     return rot @ (xp.asarray(np.eye(3)) + xp.sin(angle) * xp.asarray(k) + (1.0 - xp.cos(angle)) * xp.asarray(k @ k))
+
+
+@lru_cache(maxsize=32)
+def _workspace_points(model: RobotModel, count: int, seed: int) -> np.ndarray:
+    rng = np.random.default_rng(seed)
+    q = rng.uniform(model.lower, model.upper, size=(count, model.dof))
+    _, position = model.forward_kinematics_frame(q, np.eye(4), xp=np)
+    position = np.asarray(position)
+    position.setflags(write=False)
+    return position
 
 
 def load_robot_model(

@@ -219,6 +219,10 @@ class SolverSettings:
     # object's weights sum to at most one and no robot is over capacity.
     initial_weight: float = -1.0
     object_init: str = "linear"  # or "windows" (Fig. 6), "hold_then_goal" (V-A)
+    # "uniform": every w_ij starts at initial_weight (the paper's 0.5);
+    # "reach": in each segment an object moves in the initial guess, the
+    # robots that can reach it there share it, the others start at 0.
+    weight_init: str = "uniform"
     fix_robot_start: bool = True
     # Reject scenes whose start or goal poses no robot can reach (a quick
     # upper bound on each arm's reach, see RobotModel.reach).
@@ -486,6 +490,8 @@ def _read_dataclass(reader: _Reader, node: Any, field: str, cls: type) -> Any:
     result = cls(**values)
     if cls is SolverSettings and result.object_init not in ("hold_then_goal", "linear", "windows"):
         raise reader.fail(_join(field, "object_init"), "must be 'linear', 'windows' or 'hold_then_goal'")
+    if cls is SolverSettings and result.weight_init not in ("uniform", "reach"):
+        raise reader.fail(_join(field, "weight_init"), "must be 'uniform' or 'reach'")
     if cls is CollisionSettings and result.samples_per_segment < 2:
         raise reader.fail(_join(field, "samples_per_segment"), "must be >= 2 (both ends of every segment)")
     if cls is SolverSettings and result.initial_weight > 1.0:

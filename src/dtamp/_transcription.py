@@ -650,6 +650,8 @@ def initial_guess(problem: Problem) -> np.ndarray:
     weight = weight if weight >= 0 else 1.0 / max(len(scene.robots), len(scene.objects))
     x[layout.weight] = weight
     x[layout.handle_weight] = weight
+    if scene.solver.weight_init == "reach":
+        x[layout.weight] = _reach_weights(problem, x, weight)
     for drawer in scene.drawers:
         # A drawer holds what starts inside it (V-C: initialized to 1), nothing else.
         x[layout.weight[drawer.robot]] = 0.0
@@ -663,6 +665,55 @@ def initial_guess(problem: Problem) -> np.ndarray:
     if layout.orientation.size:
         x[layout.orientation] = 1.0 / layout.orientation.shape[-1]
     return x
+
+
+#: Radius (m) of the ball around a point in which a robot's sampled
+#: end-effector positions are counted (``solver.weight_init: reach``).
+REACH_RADIUS = 0.1
+
+
+def _reach_weights(problem: Problem, x: np.ndarray, fallback: float) -> np.ndarray:
+    """``solver.weight_init: reach``: w_ij per segment from how well each robot reaches object j there.
+
+    For each robot, a fixed cloud of end-effector positions at random joint
+    values (``RobotModel.workspace_points``) serves as a capability map: the
+    number of its points within ``REACH_RADIUS`` of a position measures how
+    many ways the robot has of reaching it (zero: out of reach; few: at the
+    edge of the workspace). In a segment where object j moves in the initial
+    guess ``x``, the robots share the object in proportion to that count at
+    the object's position in the middle of the segment; where nobody
+    reaches it everybody keeps ``fallback``; where it rests, nobody holds it
+    (0). A robot given several objects in one segment has its weights scaled
+    to sum to one (capacity). Collisions are ignored.
+    """
+    from scipy.spatial import KDTree
+
+    scene, layout = problem.scene, problem.layout
+    ordinary = [i for i in range(len(scene.robots)) if scene.drawer_of(i) is None]
+    trees = {i: KDTree(scene.robots[i].model.workspace_points()) for i in ordinary}
+    weights = np.array(x[layout.weight])
+    for j in range(len(scene.objects)):
+        position = x[layout.pose[j]][:, :3]
+        for s in range(scene.segments):
+            if np.allclose(position[s], position[s + 1], atol=1e-9):
+                weights[ordinary, j, s] = 0.0
+                continue
+            middle = 0.5 * (position[s] + position[s + 1])
+            counts = np.array(
+                [
+                    trees[i].query_ball_point(
+                        scene.robots[i].mount.rotation.T @ (middle - scene.robots[i].mount.position),
+                        REACH_RADIUS,
+                        return_length=True,
+                    )
+                    for i in ordinary
+                ],
+                dtype=float,
+            )
+            weights[ordinary, j, s] = counts / counts.sum() if counts.sum() > 0 else fallback
+    total = weights[ordinary].sum(axis=1, keepdims=True)
+    weights[ordinary] = weights[ordinary] / np.maximum(total, 1.0)
+    return weights
 
 
 def _task_windows(scene: Scene) -> dict[str, tuple[int, int]]:
