@@ -286,24 +286,31 @@ class Problem:
         self.diagonal_positions = inverse[total:].astype(np.int32)
         # Block entries above the diagonal scatter to index nnz, which the
         # scatter drops (cheaper than gathering the lower half first).
-        targets: list[jax.Array] = []
+        targets: list[np.ndarray] = []
         for lower, off in zip(positions, offsets, strict=True):
             target = np.full(lower.size, self.hessian_nnz, dtype=np.int32)
             target[lower] = inverse[off : off + int(lower.sum())]
-            targets.append(jnp.asarray(target))
-        self._scatter = tuple(
-            (jnp.asarray(f.indices[::run].astype(np.int32)), target.reshape(f.instances // run, -1))
-            for f, run, target in zip(self.families, self._runs, targets, strict=True)
-        )
-        self._data = tuple(
-            # The weight travels as an argument, not a baked constant, so a
-            # solve with other objective weights reuses the compiled kernels.
-            (
-                jnp.asarray(f.indices.astype(np.int32)),
-                jax.tree_util.tree_map(jnp.asarray, f.params),
-                jnp.asarray(np.float64(f.weight)),
+            targets.append(target)
+        # jax.device_put, not jnp.asarray: the latter runs (and, through the
+        # persistent cache, loads) a small executable per shape, 0.3 s in all
+        # for chain_5.
+        self._scatter = jax.device_put(
+            tuple(
+                (f.indices[::run].astype(np.int32), target.reshape(f.instances // run, -1))
+                for f, run, target in zip(self.families, self._runs, targets, strict=True)
             )
-            for f in self.families
+        )
+        self._data = jax.device_put(
+            tuple(
+                # The weight travels as an argument, not a baked constant, so a
+                # solve with other objective weights reuses the compiled kernels.
+                (
+                    f.indices.astype(np.int32),
+                    jax.tree_util.tree_map(np.asarray, f.params),
+                    np.float64(f.weight),
+                )
+                for f in self.families
+            )
         )
         self._rows_per_instance = {id(f): self._family_rows(f) for f in self.families}
         self._spec = tuple(
