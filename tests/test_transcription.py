@@ -20,7 +20,7 @@ def test_variable_count_reproduces_table_1(arms):
     assert problem.size == TABLE_I[arms]
 
 
-def _table_scene(**extra):
+def _table_scene():
     """Two robots, one object resting on a table: every family, table blending included."""
     doc = {
         "horizon": 4.0,
@@ -46,7 +46,7 @@ def _table_scene(**extra):
         # without them the dense reference assembly compiles in seconds.
         "collision": {"enabled": False},
     }
-    return dtamp.parse_scene({**doc, **extra}, file="table.yaml")
+    return dtamp.parse_scene(doc, file="table.yaml")
 
 
 @pytest.fixture(scope="module")
@@ -55,20 +55,7 @@ def table_problem():
 
 
 def test_every_family_jacobian_matches_finite_differences(table_problem):
-    assert {"position", "velocity", "ee_velocity"} <= _check_family_jacobians(table_problem)
-
-
-def test_custom_linearizations_with_grasp_orientations():
-    """V-D (four grasps per pair): position and velocity take another path through their linearize."""
-    problem = dtamp.build_problem(_table_scene(grasp_orientations=4))
-    checked = _check_family_jacobians(problem)
-    assert {"position", "velocity"} <= checked
-
-
-def _check_family_jacobians(problem) -> set[str]:
-    """Autodiff against central differences for a few instances of every family, and each
-    family's own linearize against autodiff; returns the names of the families with one."""
-    checked = set()
+    problem = table_problem
     rng = np.random.default_rng(0)
     x = initial_guess(problem) + rng.normal(0.0, 0.05, problem.size)
     names = set()
@@ -86,7 +73,6 @@ def _check_family_jacobians(problem) -> set[str]:
                 value, custom = jax.jit(fam.linearize)(local, params)
                 np.testing.assert_allclose(np.asarray(value), np.asarray(fam.residual(local, params)), atol=1e-12)
                 np.testing.assert_allclose(np.asarray(custom), jac, atol=1e-9, rtol=1e-7, err_msg=fam.name)
-                checked.add(fam.name)
     expected = {
         "position",
         "velocity",
@@ -105,7 +91,6 @@ def _check_family_jacobians(problem) -> set[str]:
         "object_acceleration",
     }
     assert expected <= names
-    return checked
 
 
 def test_assembled_gradient_and_gauss_newton_matrix(table_problem):

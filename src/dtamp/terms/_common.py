@@ -23,40 +23,6 @@ def spline_point(local: Float[Array, " k"], dim: int, s: Float[Array, ""], h: fl
     return _hermite.evaluate(local.reshape(4, dim), s, h, xp=jnp)
 
 
-def spline_weights(s: Float[Array, ""], h: float) -> tuple[Float[Array, "4"], Float[Array, "4"]]:
-    """Weights of the node rows ``[a, va, b, vb]`` in the value and in the
-    time derivative at ``s`` (both are linear in the rows): a Jacobian with
-    respect to (q, dq/dt) is chained to the rows with these."""
-    wv, wd, _ = _hermite.basis(s, xp=jnp)
-    scale = jnp.array([1.0, h, 1.0, h])
-    return wv * scale, wd * scale / h
-
-
-def chain_to_nodes(
-    d_value: Float[Array, "m n"],
-    d_rate: Float[Array, "m n"] | None,
-    value_weights: Array,
-    rate_weights: Array | None = None,
-) -> Float[Array, "m 4n"]:
-    """Jacobian with respect to a segment's node rows from those with respect
-    to value and rate (``d_rate`` None: the function reads the value only)."""
-    m, n = d_value.shape
-    nodes = d_value[:, None, :] * value_weights[None, :, None]
-    if d_rate is not None and rate_weights is not None:
-        nodes = nodes + d_rate[:, None, :] * rate_weights[None, :, None]
-    return nodes.reshape(m, 4 * n)
-
-
-def with_value(fn):
-    """``fn`` returning its value twice: the auxiliary output of a Jacobian."""
-
-    def both(*args):
-        value = fn(*args)
-        return value, value
-
-    return both
-
-
 Frame = tuple[Float[Array, "3 3"], Float[Array, "3"]]
 
 

@@ -17,20 +17,18 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from dtamp import _hermite
 from dtamp._scene import ObjectSpec
 from dtamp._transcription import CONSTRAINT_POINTS, ResidualFamily, TranscriptionContext, register_term
 from dtamp.terms._common import (
     Frame,
     axis_rotation,
-    chain_to_nodes,
     compose,
     feature_rate,
     invert,
     object_frame,
     pose_features,
     spline_point,
-    spline_weights,
-    with_value,
 )
 
 #: Fingers stay this far (m) inside the object's ends: |delta| <= L/2 - margin.
@@ -93,31 +91,16 @@ def _position_families(ctx: TranscriptionContext) -> list[ResidualFamily]:
         mounts = ctx.mounts(group)
         base = 4 * dof + 24  # weight, delta, theta, then the K gammas
 
-        def residual(local, p, dof=dof, base=base):
+        def residual(local, p, model=model, dof=dof, base=base):
             q, _, _ = spline_point(local[: 4 * dof], dof, p["s"], h)
             pose, _, _ = spline_point(local[4 * dof : 4 * dof + 24], 6, p["s"], h)
-            return pair_residual(q, pose, local[base:], p)
-
-        def linearize(local, p, dof=dof, base=base):
-            # The residual reads both segments only through their values at
-            # s: forward mode in (q, pose, grasp), chained to the node rows.
-            value_weights, _ = spline_weights(p["s"], h)
-            q = value_weights @ local[: 4 * dof].reshape(4, dof)
-            pose = value_weights @ local[4 * dof : 4 * dof + 24].reshape(4, 6)
-            (dq, dpose, drest), value = jax.jacfwd(with_value(pair_residual), argnums=(0, 1, 2), has_aux=True)(
-                q, pose, local[base:], p
-            )
-            blocks = [chain_to_nodes(dq, None, value_weights), chain_to_nodes(dpose, None, value_weights), drest]
-            return value, jnp.concatenate(blocks, axis=1)
-
-        def pair_residual(q, pose, rest, p, model=model):
-            weight, delta, theta = rest[0], rest[1], rest[2]
+            weight, delta, theta = local[base], local[base + 1], local[base + 2]
             ee = pose_features(model.forward_kinematics_frame(q, p["mount"]))
             if not orientations:
                 target = compose(object_frame(pose), grasp_in_object(delta, theta, p["axes"]))
                 return weight * (ee - pose_features(target))
             # V-D: gamma_k w (f - g_k) = 0 for every orientation k.
-            gamma = rest[3:]
+            gamma = local[base + 3 :]
 
             def for_orientation(share, angle):
                 target = compose(object_frame(pose), grasp_in_object(delta, theta + angle, p["axes"]))
@@ -156,7 +139,6 @@ def _position_families(ctx: TranscriptionContext) -> list[ResidualFamily]:
                 subjects=tuple(subjects),
                 times=np.array(times),
                 key=f"orientations={orientations}",
-                linearize=linearize,
             )
         )
     return families
@@ -211,6 +193,15 @@ def _velocity_family(ctx: TranscriptionContext) -> ResidualFamily:
             carried = carried + jnp.sum(jax.vmap(rate)(block, mounts), axis=0)
         return object_rate(local[:24], p) - carried
 
+    def with_value(fn):
+        """``fn`` returning its value twice: the auxiliary output of a Jacobian."""
+
+        def both(*args):
+            value = fn(*args)
+            return value, value
+
+        return both
+
     def linearize(local, p):
         # Each robot's term reads only its own segment and grasp, and its
         # segment only through q and dq/dt, which are linear in the node
@@ -218,7 +209,9 @@ def _velocity_family(ctx: TranscriptionContext) -> ResidualFamily:
         # with the Hermite weights, block by block.
         jac, value = jax.jacrev(with_value(object_rate), has_aux=True)(local[:24], p)
         blocks = [jac]
-        value_weights, rate_weights = spline_weights(p["s"], h)
+        wv, wd, _ = _hermite.basis(p["s"], xp=jnp)
+        scale = jnp.array([1.0, h, 1.0, h])
+        value_weights, rate_weights = wv * scale, wd * scale / h
         for group, block, mounts in robot_blocks(local, p):
             dof, model = group.dof, group.model
 
@@ -229,8 +222,8 @@ def _velocity_family(ctx: TranscriptionContext) -> ResidualFamily:
                 (dq, dqd, dgrasp), rate = jax.jacfwd(with_value(carried_rate), argnums=(0, 1, 2), has_aux=True)(
                     q, qd, row[4 * dof :], mount, p, model
                 )
-                dnodes = chain_to_nodes(dq, dqd, value_weights, rate_weights)
-                return rate, jnp.concatenate([dnodes, dgrasp], axis=1)
+                dnodes = dq[:, None, :] * value_weights[None, :, None] + dqd[:, None, :] * rate_weights[None, :, None]
+                return rate, jnp.concatenate([dnodes.reshape(9, 4 * dof), dgrasp], axis=1)
 
             rates, jacs = jax.vmap(one)(block, mounts)
             value = value - jnp.sum(rates, axis=0)

@@ -17,7 +17,7 @@ from dtamp._transcription import (
     TranscriptionContext,
     register_term,
 )
-from dtamp.terms._common import chain_to_nodes, spline_point, spline_weights, with_value
+from dtamp.terms._common import spline_point
 
 
 @register_term("motion")
@@ -53,39 +53,21 @@ def build(ctx: TranscriptionContext) -> list[ResidualFamily]:
             _, _, qdd = spline_point(local, dof, p["s"], h)
             return p["scale"] * qdd
 
-        def ee_rate(q, qd, mount, model=model):
-            return jax.jvp(lambda v: model.forward_kinematics_frame(v, mount)[1], (q,), (qd,))[1]
-
-        def ee_velocity(local, p, dof=dof):
+        def ee_velocity(local, p, dof=dof, model=model):
             q, qd, _ = spline_point(local, dof, p["s"], h)
-            return p["scale"] * ee_rate(q, qd, p["mount"])
-
-        def ee_velocity_linearize(local, p, dof=dof):
-            # The rate reads the segment only through q and dq/dt: forward
-            # mode in those 2 x dof directions, chained to the node rows
-            # (compiles and runs faster than reverse mode through the jvp).
-            value_weights, rate_weights = spline_weights(p["s"], h)
-            nodes = local.reshape(4, dof)
-            q, qd = value_weights @ nodes, rate_weights @ nodes
-            (dq, dqd), rate = jax.jacfwd(with_value(ee_rate), argnums=(0, 1), has_aux=True)(q, qd, p["mount"])
-            return p["scale"] * rate, p["scale"] * chain_to_nodes(dq, dqd, value_weights, rate_weights)
+            _, rate = jax.jvp(lambda v: model.forward_kinematics_frame(v, p["mount"])[1], (q,), (qd,))
+            return p["scale"] * rate
 
         common = {"indices": np.array(indices), "subjects": tuple(subjects), "times": np.array(times)}
-        for name, fn, linearize, weight, extra in (
-            ("joint_velocity", joint_velocity, None, weights.joint_velocity, {}),
-            ("joint_acceleration", joint_acceleration, None, weights.joint_acceleration, {}),
-            ("ee_velocity", ee_velocity, ee_velocity_linearize, weights.ee_velocity, {"mount": np.array(mount_rows)}),
+        for name, fn, weight, extra in (
+            ("joint_velocity", joint_velocity, weights.joint_velocity, {}),
+            ("joint_acceleration", joint_acceleration, weights.joint_acceleration, {}),
+            ("ee_velocity", ee_velocity, weights.ee_velocity, {"mount": np.array(mount_rows)}),
         ):
             if weight > 0:
                 families.append(
                     ResidualFamily(
-                        name=name,
-                        kind="objective",
-                        residual=fn,
-                        params={**params, **extra},
-                        weight=weight,
-                        linearize=linearize,
-                        **common,
+                        name=name, kind="objective", residual=fn, params={**params, **extra}, weight=weight, **common
                     )
                 )
 
