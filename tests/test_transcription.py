@@ -20,7 +20,7 @@ def test_variable_count_reproduces_table_1(arms):
     assert problem.size == TABLE_I[arms]
 
 
-def _table_scene():
+def _table_scene(**extra):
     """Two robots, one object resting on a table: every family, table blending included."""
     doc = {
         "horizon": 4.0,
@@ -46,7 +46,7 @@ def _table_scene():
         # without them the dense reference assembly compiles in seconds.
         "collision": {"enabled": False},
     }
-    return dtamp.parse_scene(doc, file="table.yaml")
+    return dtamp.parse_scene({**doc, **extra}, file="table.yaml")
 
 
 @pytest.fixture(scope="module")
@@ -55,7 +55,19 @@ def table_problem():
 
 
 def test_every_family_jacobian_matches_finite_differences(table_problem):
-    problem = table_problem
+    assert "velocity" in _check_family_jacobians(table_problem)
+
+
+def test_custom_linearizations_with_grasp_orientations():
+    """V-D (four grasps per pair): the velocity constraint's linearize takes another path."""
+    problem = dtamp.build_problem(_table_scene(grasp_orientations=4))
+    assert "velocity" in _check_family_jacobians(problem)
+
+
+def _check_family_jacobians(problem) -> set[str]:
+    """Autodiff against central differences for a few instances of every family, and each
+    family's own linearize against autodiff; returns the names of the families with one."""
+    checked = set()
     rng = np.random.default_rng(0)
     x = initial_guess(problem) + rng.normal(0.0, 0.05, problem.size)
     names = set()
@@ -73,6 +85,7 @@ def test_every_family_jacobian_matches_finite_differences(table_problem):
                 value, custom = jax.jit(fam.linearize)(local, params)
                 np.testing.assert_allclose(np.asarray(value), np.asarray(fam.residual(local, params)), atol=1e-12)
                 np.testing.assert_allclose(np.asarray(custom), jac, atol=1e-9, rtol=1e-7, err_msg=fam.name)
+                checked.add(fam.name)
     expected = {
         "position",
         "velocity",
@@ -91,6 +104,7 @@ def test_every_family_jacobian_matches_finite_differences(table_problem):
         "object_acceleration",
     }
     assert expected <= names
+    return checked
 
 
 def test_assembled_gradient_and_gauss_newton_matrix(table_problem):
