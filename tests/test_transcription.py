@@ -164,12 +164,12 @@ def test_orientation_residual_smooth_through_half_turn(table_problem):
 
 
 def test_workspace_points_are_forward_kinematics_at_joint_values_within_limits():
-    from dtamp._robot import get_builtin_model
+    from dtamp._robot import get_builtin_model, random_configurations
 
     model = get_builtin_model("ur5")
     points = model.workspace_points(count=64, seed=3)
-    rng = np.random.default_rng(3)
-    q = rng.uniform(model.lower, model.upper, size=(64, model.dof))
+    q = random_configurations(model, 64, seed=3)
+    assert np.isfinite(q).all() and (q >= model.lower).all() and (q <= model.upper).all()
     for k in (0, 17, 63):
         _, position = model.forward_kinematics_frame(q[k], np.eye(4), xp=np)
         np.testing.assert_allclose(points[k], position, atol=1e-12)

@@ -33,7 +33,7 @@ from typing import Any
 import numpy as np
 
 from dtamp import _config
-from dtamp._robot import RobotModel, resolve_mesh_filename
+from dtamp._robot import RobotModel, random_configurations, resolve_mesh_filename
 from dtamp._rotations import matrix_to_pose_np, rpy_to_matrix_np
 
 __all__ = ["CollisionModel", "collision_model"]
@@ -305,13 +305,6 @@ def _build(model: RobotModel, fit: dict, self_pairs: list | None) -> CollisionMo
     return dataclasses.replace(cm, self_pairs=pairs)  # type: ignore[arg-type]
 
 
-def _random_configurations(model: RobotModel, count: int, seed: int = 0) -> np.ndarray:
-    rng = np.random.default_rng(seed)
-    lo = np.where(np.isfinite(model.lower), model.lower, -np.pi)
-    hi = np.where(np.isfinite(model.upper), model.upper, np.pi)
-    return lo + (hi - lo) * rng.random((count, model.dof))
-
-
 def primitive_distance_np(geom1: dict, p1: tuple[str, int], geom2: dict, p2: tuple[str, int], cm1, cm2) -> float:
     """Approximate signed distance between two world primitives (NumPy, for pruning and tests)."""
     pts1, r1 = _primitive_samples(geom1, p1, cm1)
@@ -348,7 +341,7 @@ def _select_self_pairs(model: RobotModel, cm: CollisionModel) -> list:
     if not candidates:
         return []
     mount = np.eye(4)
-    configs = [model.default_rest, *_random_configurations(model, _SELF_SAMPLES)]
+    configs = [model.default_rest, *random_configurations(model, _SELF_SAMPLES)]
     hits = np.zeros(len(candidates))
     at_rest = np.zeros(len(candidates), bool)
     for c, q in enumerate(configs):

@@ -27,6 +27,15 @@ def basis(s: Any, xp: Any = np) -> tuple[Any, Any, Any]:
     return value, first, second
 
 
+def node_weights(s: Any, h: Any, xp: Any = np) -> tuple[Any, Any]:
+    """Weights of a segment's raw rows ``[a, va, b, vb]`` in the value and in
+    the time derivative at ``s``: both are linear in the rows, so a Jacobian
+    with respect to (value, rate) chains to the rows with these."""
+    wv, wd, _ = basis(s, xp)
+    scale = xp.asarray([1.0, h, 1.0, h])
+    return wv * scale, wd * scale / h
+
+
 def evaluate(segment: Any, s: Any, h: Any, xp: Any = np) -> tuple[Any, Any, Any]:
     """Value, time derivative and second time derivative on one segment.
 

@@ -224,8 +224,8 @@ class RobotModel:
     def workspace_points(self, count: int = 50000, seed: int = 0) -> np.ndarray:
         """[count, 3] end-effector positions, in the root frame, at random joint values.
 
-        Joint values are drawn uniformly within the limits (a fixed seed, so
-        the result is deterministic). A cloud of reachable points, used to
+        Joint values come from :func:`random_configurations` (uniform within
+        the limits, a fixed seed, so the result is deterministic). A cloud of reachable points, used to
         tell which robots can reach an object when the association weights
         are initialized (``solver.weight_init: reach``).
         """
@@ -326,10 +326,17 @@ def _rotate_about(rot: Any, axis: np.ndarray, angle: Any, xp: Any = jnp) -> Any:
     return rot @ (xp.asarray(np.eye(3)) + xp.sin(angle) * xp.asarray(k) + (1.0 - xp.cos(angle)) * xp.asarray(k @ k))
 
 
+def random_configurations(model: RobotModel, count: int, seed: int = 0) -> np.ndarray:
+    """[count, dof] joint values drawn uniformly within the limits (continuous joints: +-pi)."""
+    rng = np.random.default_rng(seed)
+    lo = np.where(np.isfinite(model.lower), model.lower, -np.pi)
+    hi = np.where(np.isfinite(model.upper), model.upper, np.pi)
+    return lo + (hi - lo) * rng.random((count, model.dof))
+
+
 @lru_cache(maxsize=32)
 def _workspace_points(model: RobotModel, count: int, seed: int) -> np.ndarray:
-    rng = np.random.default_rng(seed)
-    q = rng.uniform(model.lower, model.upper, size=(count, model.dof))
+    q = random_configurations(model, count, seed)
     _, position = model.forward_kinematics_frame(q, np.eye(4), xp=np)
     position = np.asarray(position)
     position.setflags(write=False)

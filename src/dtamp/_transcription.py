@@ -700,12 +700,13 @@ def _reach_weights(problem: Problem, x: np.ndarray, fallback: float) -> np.ndarr
     trees = {i: KDTree(scene.robots[i].model.workspace_points()) for i in ordinary}
     weights = np.array(x[layout.weight])
     for j in range(len(scene.objects)):
-        position = x[layout.pose[j]][:, :3]
+        pose = x[layout.pose[j]]
         for s in range(scene.segments):
-            if np.allclose(position[s], position[s + 1], atol=1e-9):
+            # Resting: neither position nor orientation changes over the segment.
+            if np.allclose(pose[s], pose[s + 1], atol=1e-9):
                 weights[ordinary, j, s] = 0.0
                 continue
-            middle = 0.5 * (position[s] + position[s + 1])
+            middle = 0.5 * (pose[s, :3] + pose[s + 1, :3])
             counts = np.array(
                 [
                     trees[i].query_ball_point(

@@ -18,6 +18,16 @@ from dtamp._rotations import rotvec_to_matrix
 ORIENTATION_LENGTH = 0.1
 
 
+def with_value(fn):
+    """``fn`` returning its value twice: the auxiliary output of a Jacobian."""
+
+    def both(*args):
+        value = fn(*args)
+        return value, value
+
+    return both
+
+
 def spline_point(local: Float[Array, " k"], dim: int, s: Float[Array, ""], h: float) -> tuple[Array, Array, Array]:
     """Value, velocity and acceleration of a segment's ``[a, va, b, vb]``."""
     return _hermite.evaluate(local.reshape(4, dim), s, h, xp=jnp)

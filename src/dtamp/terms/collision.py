@@ -58,10 +58,11 @@ from dtamp._collision import (
     capsule_capsule_distance,
     capsule_halfspace_distance,
 )
-from dtamp._collision_model import _random_configurations, collision_model, point_box_distance_np
-from dtamp._robot import RobotModel
+from dtamp._collision_model import collision_model, point_box_distance_np
+from dtamp._robot import RobotModel, random_configurations
 from dtamp._rotations import rotvec_to_matrix
 from dtamp._transcription import ResidualFamily, TranscriptionContext, register_term
+from dtamp.terms._common import with_value
 
 Prim = tuple[str, int]
 _UP = np.array([0.0, 0.0, 1.0])
@@ -175,11 +176,7 @@ def _pair_linearization(pairs: _Pairs, geometry: jax.Array, geometry_jac: jax.Ar
     for kernel, gather in pairs.gathers.items():
         fn = _KERNELS[kernel]
 
-        def with_aux(v, c, fn=fn):
-            value = jnp.atleast_1d(fn(v, c))
-            return value, value
-
-        grad, value = jax.vmap(jax.jacrev(with_aux, has_aux=True))(
+        grad, value = jax.vmap(jax.jacrev(with_value(lambda v, c, fn=fn: jnp.atleast_1d(fn(v, c))), has_aux=True))(
             geometry[gather], jnp.asarray(pairs.constants[kernel])
         )
         jacs.append(jnp.einsum("cpg,cgv->cpv", grad, geometry_jac[gather]).reshape(-1, geometry_jac.shape[1]))
@@ -225,7 +222,7 @@ class _FamilySpec:
         """The source's configuration (joints or pose) at the sample, and d(it)/d(its 4 node rows)."""
         lo, hi = source.local
         dim = (hi - lo) // 4
-        weights = _hermite.basis(p["s"], xp=jnp)[0] * jnp.array([1.0, self.builder.h, 1.0, self.builder.h])
+        weights = _hermite.node_weights(p["s"], self.builder.h, xp=jnp)[0]
         return weights @ local[lo:hi].reshape(4, dim), weights
 
     def source_geometry(self, source: _Source, value: jax.Array | None, p: dict) -> jax.Array:
@@ -508,7 +505,7 @@ class _Builder:
     def _floor_primitives(self, i: int) -> tuple[Prim, ...]:
         robot, cm = self.scene.robots[i], self.models[i]
         model, mount = robot.model, robot.mount.matrix()
-        configs = _random_configurations(model, 200, seed=1)
+        configs = random_configurations(model, 200, seed=1)
         close = np.zeros(len(cm.primitives))
         for q in configs:
             geom = cm.world(model.body_frames(q, mount, xp=np))

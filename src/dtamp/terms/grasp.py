@@ -29,6 +29,7 @@ from dtamp.terms._common import (
     object_frame,
     pose_features,
     spline_point,
+    with_value,
 )
 
 #: Fingers stay this far (m) inside the object's ends: |delta| <= L/2 - margin.
@@ -193,15 +194,6 @@ def _velocity_family(ctx: TranscriptionContext) -> ResidualFamily:
             carried = carried + jnp.sum(jax.vmap(rate)(block, mounts), axis=0)
         return object_rate(local[:24], p) - carried
 
-    def with_value(fn):
-        """``fn`` returning its value twice: the auxiliary output of a Jacobian."""
-
-        def both(*args):
-            value = fn(*args)
-            return value, value
-
-        return both
-
     def linearize(local, p):
         # Each robot's term reads only its own segment and grasp, and its
         # segment only through q and dq/dt, which are linear in the node
@@ -209,9 +201,7 @@ def _velocity_family(ctx: TranscriptionContext) -> ResidualFamily:
         # with the Hermite weights, block by block.
         jac, value = jax.jacrev(with_value(object_rate), has_aux=True)(local[:24], p)
         blocks = [jac]
-        wv, wd, _ = _hermite.basis(p["s"], xp=jnp)
-        scale = jnp.array([1.0, h, 1.0, h])
-        value_weights, rate_weights = wv * scale, wd * scale / h
+        value_weights, rate_weights = _hermite.node_weights(p["s"], h, xp=jnp)
         for group, block, mounts in robot_blocks(local, p):
             dof, model = group.dof, group.model
 
