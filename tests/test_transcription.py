@@ -55,13 +55,13 @@ def table_problem():
 
 
 def test_every_family_jacobian_matches_finite_differences(table_problem):
-    assert "velocity" in _check_family_jacobians(table_problem)
+    assert {"position", "velocity", "ee_velocity"} <= _check_family_jacobians(table_problem)
 
 
 def test_custom_linearizations_with_grasp_orientations():
     """V-D (four grasps per pair): the velocity constraint's linearize takes another path."""
     problem = dtamp.build_problem(_table_scene(grasp_orientations=4))
-    assert "velocity" in _check_family_jacobians(problem)
+    assert {"position", "velocity", "ee_velocity"} <= _check_family_jacobians(problem)
 
 
 def _check_family_jacobians(problem) -> set[str]:

@@ -36,6 +36,16 @@ def node_weights(s: Any, h: Any, xp: Any = np) -> tuple[Any, Any]:
     return wv * scale, wd * scale / h
 
 
+def chain_rows(value_weights: Any, d_value: Any, rate_weights: Any = None, d_rate: Any = None) -> Any:
+    """Jacobian with respect to a segment's rows ``[a, va, b, vb]`` (flattened, ``4 d``)
+    from the Jacobians ``[m, d]`` with respect to the value and, optionally, the rate
+    at the point whose :func:`node_weights` are given."""
+    out = d_value[:, None, :] * value_weights[None, :, None]
+    if d_rate is not None:
+        out = out + d_rate[:, None, :] * rate_weights[None, :, None]
+    return out.reshape(out.shape[0], -1)
+
+
 def evaluate(segment: Any, s: Any, h: Any, xp: Any = np) -> tuple[Any, Any, Any]:
     """Value, time derivative and second time derivative on one segment.
 

@@ -189,7 +189,10 @@ class RobotModel:
         operations to trace, compile and differentiate. ``xp`` is
         ``jax.numpy`` (default) or ``numpy`` (writing results without JAX).
         """
-        rot, pos = self.body_frames(q, mount, xp)[-1]
+        return self._end_effector(self.body_frames(q, mount, xp)[-1], xp)
+
+    def _end_effector(self, last_body: tuple[Any, Any], xp: Any) -> tuple[Any, Any]:
+        rot, pos = last_body
         tail = self.tail
         pos = pos + rot @ xp.asarray(tail[:3, 3])
         if not np.allclose(tail[:3, :3], np.eye(3)):
@@ -205,21 +208,39 @@ class RobotModel:
         joint k. Links attached by fixed joints belong to the body above them
         (see :mod:`dtamp._collision_model`).
         """
+        return self._chain(q, mount, xp)[0]
+
+    def joint_frames(
+        self, q: Float[Array, " n"], mount: Float[Array, "4 4"]
+    ) -> tuple[Float[Array, "n 3"], Float[Array, "n 3"], tuple[Any, Any]]:
+        """World axis and origin of every joint, and the end-effector frame.
+
+        Joint k turns (or slides) everything after it about its world axis
+        through its origin, so these give the Jacobians of points and
+        directions fixed to the end effector in closed form
+        (:mod:`dtamp.terms._kinematics`) instead of by nested autodiff.
+        """
+        frames, axes, origins = self._chain(q, mount, jnp)
+        return jnp.stack(axes), jnp.stack(origins), self._end_effector(frames[-1], jnp)
+
+    def _chain(self, q: Any, mount: Any, xp: Any) -> tuple[list[tuple[Any, Any]], list[Any], list[Any]]:
         rot, pos = mount[:3, :3], mount[:3, 3]
-        frames = [(rot, pos)]
+        frames, axes, origins = [(rot, pos)], [], []
         for k, joint_type in enumerate(self.joint_types):
             origin = self.joint_origins[k]
             pos = pos + rot @ xp.asarray(origin[:3, 3])
             if not np.allclose(origin[:3, :3], np.eye(3)):
                 rot = rot @ xp.asarray(origin[:3, :3])
             axis = self.joint_axes[k]
+            axes.append(rot @ xp.asarray(axis))
+            origins.append(pos)
             # q[..., k]: one configuration, or (numpy) a batch of them [B, n].
             if joint_type == "prismatic":
                 pos = pos + (rot @ xp.asarray(axis)) * q[..., k, None]
             else:
                 rot = _rotate_about(rot, axis, q[..., k], xp)
             frames.append((rot, pos))
-        return frames
+        return frames, axes, origins
 
     def workspace_points(self, count: int = 50000, seed: int = 0) -> np.ndarray:
         """[count, 3] end-effector positions, in the root frame, at random joint values.

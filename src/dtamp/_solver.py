@@ -134,7 +134,8 @@ class BandedCholesky:
         self._band_flat = low[in_band] * (self.bandwidth + 1) + (high - low)[in_band]
         coupling = (low < interior) & (high >= interior)
         self._coupling_entries = np.flatnonzero(coupling)
-        self._coupling_flat = low[coupling] * border + (high[coupling] - interior)
+        # Column 0 of the stacked right-hand side is b; the coupling follows.
+        self._coupling_flat = low[coupling] * (border + 1) + 1 + (high[coupling] - interior)
         corner = low >= interior
         self._corner_entries = np.flatnonzero(corner)
         self._corner_flat = (high[corner] - interior) * border + (low[corner] - interior)
@@ -156,7 +157,7 @@ class BandedCholesky:
         """
         import scipy.linalg
 
-        band_factor, band_solve = scipy.linalg.get_lapack_funcs(("pbtrf", "pbtrs"), dtype=np.float64)
+        band_factor, triangular_solve = scipy.linalg.get_lapack_funcs(("pbtrf", "tbtrs"), dtype=np.float64)
         n1, g = self.interior, self.border
         band = np.zeros((n1, self.bandwidth + 1))
         band.reshape(-1)[self._band_flat] = data[self._band_entries]
@@ -164,20 +165,25 @@ class BandedCholesky:
         if info != 0:
             raise np.linalg.LinAlgError(f"band not positive definite (dpbtrf info {info})")
         permuted = np.asarray(rhs, dtype=float)[self.order]
-        interior_part, info = band_solve(factor, permuted[:n1], lower=1)
+        # With the band A = L L^T, coupling C and corner D: one forward
+        # substitution gives Z = L^-1 C and y = L^-1 b together, the border
+        # solves the Schur complement D - Z^T Z, one back substitution the rest.
+        stacked = np.zeros((n1, g + 1))
+        stacked[:, 0] = permuted[:n1]
+        stacked.reshape(-1)[self._coupling_flat] = data[self._coupling_entries]
+        forward, info = triangular_solve(factor, stacked, uplo="L")
+        interior_rhs = forward[:, 0]
+        border_part = np.zeros(0)
         if g:
-            coupling = np.zeros((n1, g))
-            coupling.reshape(-1)[self._coupling_flat] = data[self._coupling_entries]
+            solved_coupling = forward[:, 1:]
             corner = np.zeros((g, g))
             corner.reshape(-1)[self._corner_flat] = data[self._corner_entries]
-            solved_coupling, info = band_solve(factor, coupling, lower=1)
-            schur = corner - coupling.T @ solved_coupling
+            schur = corner - solved_coupling.T @ solved_coupling
             schur_factor = scipy.linalg.cho_factor(schur, lower=True, check_finite=False)
-            border_part = scipy.linalg.cho_solve(schur_factor, permuted[n1:] - coupling.T @ interior_part)
-            interior_part = interior_part - solved_coupling @ border_part
-            permuted = np.concatenate([interior_part, border_part])
-        else:
-            permuted = interior_part
+            border_part = scipy.linalg.cho_solve(schur_factor, permuted[n1:] - solved_coupling.T @ interior_rhs)
+            interior_rhs = interior_rhs - solved_coupling @ border_part
+        interior_part, info = triangular_solve(factor, interior_rhs[:, None], uplo="L", trans="T")
+        permuted = np.concatenate([interior_part[:, 0], border_part])
         out = np.empty(self.size)
         out[self.order] = permuted
         if not np.all(np.isfinite(out)):

@@ -20,6 +20,7 @@ import numpy as np
 from dtamp import _hermite
 from dtamp._scene import ObjectSpec
 from dtamp._transcription import CONSTRAINT_POINTS, ResidualFamily, TranscriptionContext, register_term
+from dtamp.terms import _kinematics
 from dtamp.terms._common import (
     Frame,
     axis_rotation,
@@ -109,6 +110,52 @@ def _position_families(ctx: TranscriptionContext) -> list[ResidualFamily]:
 
             return jax.vmap(for_orientation)(gamma, jnp.asarray(angles)).reshape(-1)
 
+        def linearize(local, p, model=model, dof=dof, base=base):
+            # The end effector's features move with q in closed form
+            # (_kinematics); the target is cheap, so forward-mode over its
+            # eight inputs (pose, delta, theta). Both chain to the node rows
+            # through the Hermite value weights.
+            value_weights, _ = _hermite.node_weights(p["s"], h, xp=jnp)
+            q = value_weights @ local[: 4 * dof].reshape(4, dof)
+            pose = value_weights @ local[4 * dof : 4 * dof + 24].reshape(4, 6)
+            weight, offsets = local[base], local[base + 1 : base + 3]
+            revolute = _kinematics.revolute_mask(model)
+            axes, origins, ee = model.joint_frames(q, p["mount"])
+            ee_features = pose_features(ee)
+            ee_jacobian = _kinematics.as_jacobian(_kinematics.feature_columns(axes, origins, revolute, ee))
+
+            def target(pose, delta_theta, angle):
+                grasp = grasp_in_object(delta_theta[0], delta_theta[1] + angle, p["axes"])
+                return pose_features(compose(object_frame(pose), grasp))
+
+            def for_angle(angle):
+                (d_pose, d_offsets), value = jax.jacfwd(with_value(target), argnums=(0, 1), has_aux=True)(
+                    pose, offsets, angle
+                )
+                return ee_features - value, d_pose, d_offsets
+
+            def block(scale, difference, d_pose, d_offsets):
+                # d/d[robot rows, object rows, weight, delta, theta] of scale * w * (f - g)
+                return jnp.concatenate(
+                    [
+                        scale * weight * _hermite.chain_rows(value_weights, ee_jacobian),
+                        -scale * weight * _hermite.chain_rows(value_weights, d_pose),
+                        scale * difference[:, None],
+                        -scale * weight * d_offsets,
+                    ],
+                    axis=1,
+                )
+
+            if not orientations:
+                difference, d_pose, d_offsets = for_angle(0.0)
+                return weight * difference, block(1.0, difference, d_pose, d_offsets)
+            gamma = local[base + 3 :]
+            differences, d_poses, d_offsets = jax.vmap(for_angle)(jnp.asarray(angles))
+            shared = jax.vmap(block)(gamma, differences, d_poses, d_offsets)  # [K, 9, base + 3 - 0]
+            own = weight * differences[:, :, None] * jnp.eye(orientations)[:, None, :]  # d/d gamma_k
+            value = (gamma[:, None] * weight * differences).reshape(-1)
+            return value, jnp.concatenate([shared, own], axis=2).reshape(9 * orientations, -1)
+
         indices, params, subjects, times = [], {"s": [], "mount": [], "axes": []}, [], []
         for g, i in enumerate(group.robots):
             for j, obj in enumerate(scene.objects):
@@ -140,6 +187,7 @@ def _position_families(ctx: TranscriptionContext) -> list[ResidualFamily]:
                 subjects=tuple(subjects),
                 times=np.array(times),
                 key=f"orientations={orientations}",
+                linearize=linearize,
             )
         )
     return families
@@ -208,12 +256,9 @@ def _velocity_family(ctx: TranscriptionContext) -> ResidualFamily:
             def one(row, mount, dof=dof, model=model):
                 nodes = row[: 4 * dof].reshape(4, dof)
                 q, qd = value_weights @ nodes, rate_weights @ nodes
-
-                (dq, dqd, dgrasp), rate = jax.jacfwd(with_value(carried_rate), argnums=(0, 1, 2), has_aux=True)(
-                    q, qd, row[4 * dof :], mount, p, model
-                )
-                dnodes = dq[:, None, :] * value_weights[None, :, None] + dqd[:, None, :] * rate_weights[None, :, None]
-                return rate, jnp.concatenate([dnodes.reshape(9, 4 * dof), dgrasp], axis=1)
+                rate, dq, dqd, dgrasp = _carried_rate_linearized(q, qd, row[4 * dof :], mount, p, model, orientations)
+                d_rows = _hermite.chain_rows(value_weights, dq, rate_weights, dqd)
+                return rate, jnp.concatenate([d_rows, dgrasp], axis=1)
 
             rates, jacs = jax.vmap(one)(block, mounts)
             value = value - jnp.sum(rates, axis=0)
@@ -254,4 +299,41 @@ def _velocity_family(ctx: TranscriptionContext) -> ResidualFamily:
         times=np.array(times),
         key=f"orientations={orientations}",
         linearize=linearize,
+    )
+
+
+def _carried_rate_linearized(q, qd, grasp, mount, p, model, orientations):
+    """One robot's term of the velocity constraint, w * d/dt(features of the grasped frame),
+    and its derivatives with respect to q, dq/dt and the grasp ``[w, delta, theta, gamma_1..K]``,
+    in closed form (:mod:`dtamp.terms._kinematics`)."""
+    revolute = _kinematics.revolute_mask(model)
+    axes, origins, ee = model.joint_frames(q, mount)
+    spin = _kinematics.cross_matrix(_kinematics.angular_rate(axes, revolute, qd))
+    weight, offsets = grasp[0], grasp[1:3]
+
+    def for_angle(angle):
+        def grasped(delta_theta):
+            object_in_ee = invert(grasp_in_object(delta_theta[0], delta_theta[1] + angle, p["axes"]))
+            return compose(ee, object_in_ee)
+
+        frame = grasped(offsets)
+        columns = _kinematics.feature_columns(axes, origins, revolute, frame)
+        jacobian = _kinematics.as_jacobian(columns)
+        # Each feature vector's rate is spin x (vector) plus terms free of
+        # the grasp, so the grasp enters through the vectors alone.
+        moved = jax.jacfwd(lambda v: pose_features(grasped(v)))(offsets).reshape(3, 3, 2)
+        d_offsets = jnp.einsum("ij,vjk->vik", spin, moved).reshape(9, 2)
+        return jacobian @ qd, _kinematics.rate_jacobian(axes, revolute, columns, qd), jacobian, d_offsets
+
+    if not orientations:
+        rate, d_q, d_qd, d_offsets = for_angle(0.0)
+        return weight * rate, weight * d_q, weight * d_qd, jnp.concatenate([rate[:, None], weight * d_offsets], axis=1)
+    rates, d_qs, d_qds, d_offsets = jax.vmap(for_angle)(jnp.asarray(orientation_angles(orientations)))
+    share = grasp[3:]
+    mixed = share @ rates
+    return (
+        weight * mixed,
+        weight * jnp.einsum("k,kin->in", share, d_qs),
+        weight * jnp.einsum("k,kin->in", share, d_qds),
+        jnp.concatenate([mixed[:, None], weight * jnp.einsum("k,kij->ij", share, d_offsets), weight * rates.T], axis=1),
     )

@@ -8,8 +8,10 @@ sum of squares is the integral (exact for joint velocity and acceleration).
 from __future__ import annotations
 
 import jax
+import jax.numpy as jnp
 import numpy as np
 
+from dtamp import _hermite
 from dtamp._transcription import (
     QUADRATURE_POINTS,
     QUADRATURE_WEIGHTS,
@@ -17,6 +19,7 @@ from dtamp._transcription import (
     TranscriptionContext,
     register_term,
 )
+from dtamp.terms import _kinematics
 from dtamp.terms._common import spline_point
 
 
@@ -58,16 +61,36 @@ def build(ctx: TranscriptionContext) -> list[ResidualFamily]:
             _, rate = jax.jvp(lambda v: model.forward_kinematics_frame(v, p["mount"])[1], (q,), (qd,))
             return p["scale"] * rate
 
+        def ee_velocity_linearize(local, p, dof=dof, model=model):
+            # Closed form (_kinematics): the rate is J(q) dq/dt, its
+            # derivative J in dq/dt and rate_jacobian in q.
+            value_weights, rate_weights = _hermite.node_weights(p["s"], h, xp=jnp)
+            nodes = local.reshape(4, dof)
+            q, qd = value_weights @ nodes, rate_weights @ nodes
+            revolute = _kinematics.revolute_mask(model)
+            axes, origins, ee = model.joint_frames(q, p["mount"])
+            columns = _kinematics.feature_columns(axes, origins, revolute, ee)[:, :1]
+            jacobian = _kinematics.as_jacobian(columns)
+            d_q = _kinematics.rate_jacobian(axes, revolute, columns, qd)
+            d_rows = _hermite.chain_rows(value_weights, d_q, rate_weights, jacobian)
+            return p["scale"] * (jacobian @ qd), p["scale"] * d_rows
+
         common = {"indices": np.array(indices), "subjects": tuple(subjects), "times": np.array(times)}
-        for name, fn, weight, extra in (
-            ("joint_velocity", joint_velocity, weights.joint_velocity, {}),
-            ("joint_acceleration", joint_acceleration, weights.joint_acceleration, {}),
-            ("ee_velocity", ee_velocity, weights.ee_velocity, {"mount": np.array(mount_rows)}),
+        for name, fn, weight, extra, linearize in (
+            ("joint_velocity", joint_velocity, weights.joint_velocity, {}, None),
+            ("joint_acceleration", joint_acceleration, weights.joint_acceleration, {}, None),
+            ("ee_velocity", ee_velocity, weights.ee_velocity, {"mount": np.array(mount_rows)}, ee_velocity_linearize),
         ):
             if weight > 0:
                 families.append(
                     ResidualFamily(
-                        name=name, kind="objective", residual=fn, params={**params, **extra}, weight=weight, **common
+                        name=name,
+                        kind="objective",
+                        residual=fn,
+                        params={**params, **extra},
+                        weight=weight,
+                        linearize=linearize,
+                        **common,
                     )
                 )
 
