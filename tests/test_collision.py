@@ -298,6 +298,47 @@ def test_active_set_linearization_equals_the_full_one(monkeypatch):
     assert branches == {True, False}
 
 
+def test_broad_phase_keeps_every_violated_row_exact(monkeypatch):
+    """The cost's collision values (bounding spheres, then exact distances of the near pairs)
+    equal the exact residual on every violated row and are >= 0 on the others.
+
+    Checked with few near pairs (one chunk) and with many (several chunks,
+    ``NEAR_FRACTION`` small), on chain_2 (capsules against capsules and
+    the block's box) and wall.yaml (the mobile base's box).
+    """
+    chunks = set()
+    for name, fraction in (("chain_2", collision_terms.NEAR_FRACTION), ("wall", 0.002)):
+        monkeypatch.setattr(collision_terms, "NEAR_FRACTION", fraction)
+        problem = dtamp.build_problem(dtamp.load_scene(REPO / "scenes" / "paper" / f"{name}.yaml"))
+        rng = np.random.default_rng(6)
+        x = initial_guess(problem) + rng.normal(0.0, 0.3, problem.size)
+        checked = 0
+        for fam, (idx, params, _) in zip(problem.families, problem._data, strict=True):
+            if fam.batch_residual is None:
+                continue
+            exact = np.asarray(jax.vmap(fam.residual)(jnp.asarray(x)[idx], params))
+            culled = np.asarray(jax.jit(fam.batch_residual)(jnp.asarray(x)[idx], params))
+            violated = exact < 0
+            np.testing.assert_allclose(culled[violated], exact[violated], rtol=1e-12, atol=1e-12, err_msg=fam.name)
+            assert np.all(culled[~violated] >= 0), fam.name
+            # Rows the broad phase cleared carry their bound, not the distance.
+            checked += int(np.sum(culled != exact))
+            spec = fam.batch_residual.__self__
+            geometry = jax.vmap(spec.geometry)(jnp.asarray(x)[idx], params)
+            for kernel, gather in spec.pairs.gathers.items():
+                if kernel in collision_terms._BOUNDS:
+                    bound = jax.vmap(jax.vmap(collision_terms._BOUNDS[kernel]), in_axes=(0, None))(
+                        geometry[:, gather], jnp.asarray(spec.pairs.constants[kernel])
+                    )
+                    near = int(np.sum(np.asarray(bound) <= spec.margin))
+                    # More near pairs than one chunk holds: the loop's other chunks ran.
+                    chunks.add(near > np.ceil(fraction * bound.size))
+        assert checked > 0
+        cost = problem.cost(x, (1e3, 1e6))[0]
+        assert np.isfinite(cost) and cost > 0
+    assert True in chunks
+
+
 def test_hand_pairs_switch_off_while_holding():
     scene = dtamp.load_scene(REPO / "scenes" / "paper" / "chain_2.yaml")
     problem = dtamp.build_problem(scene)

@@ -95,6 +95,13 @@ class ResidualFamily:
     #: since a satisfied inequality contributes nothing to the cubic penalty,
     #: its gradient or J^T J.
     active_fraction: float | None = None
+    #: Optional ``batch_residual(locals [I, L], params) -> [I, m]``: the values
+    #: of all instances at once, for the cost (the line search) and for
+    #: finding the violated instances, in place of ``vmap(residual)``. For an
+    #: inequality family it must equal the residual on every violated row
+    #: and may return any value >= 0 on a satisfied one, so that a family can
+    #: skip rows it can bound away from contact (collision broad phase).
+    batch_residual: Callable[[jax.Array, Any], jax.Array] | None = None
 
     @property
     def instances(self) -> int:
@@ -314,7 +321,14 @@ class Problem:
         )
         self._rows_per_instance = {id(f): self._family_rows(f) for f in self.families}
         self._spec = tuple(
-            (f.residual, f.kind, f.linearize or self._jacobian_mode(f), _active_capacity(f), run)
+            (
+                f.residual,
+                f.kind,
+                f.linearize or self._jacobian_mode(f),
+                _active_capacity(f),
+                run,
+                f.batch_residual or jax.vmap(f.residual),
+            )
             for f, run in zip(self.families, self._runs, strict=True)
         )
         self.rows = int(sum(f.instances * self._rows_per_instance[id(f)] for f in self.families))
@@ -388,6 +402,7 @@ class Problem:
                     fam.kind,
                     fam.key,
                     fam.active_fraction,
+                    fam.batch_residual is not None,
                     tuple(idx.shape),
                     str(jax.tree_util.tree_structure(params)),
                     leaves,
@@ -486,7 +501,7 @@ def _accumulate(terms, grad, hess, run_idx, target):
     return jnp.sum(r * r), grad, hess
 
 
-def _active_set_terms(residual, kind, weight, mode, capacity, run, x, penalty, idx, params, grad, hess, target):
+def _active_set_terms(residual, kind, weight, mode, capacity, run, batch, x, penalty, idx, params, grad, hess, target):
     """Linearize only the instances with a violated row, ``capacity`` at a time.
 
     Usually one chunk holds them all; a loop rather than a second branch
@@ -494,7 +509,7 @@ def _active_set_terms(residual, kind, weight, mode, capacity, run, x, penalty, i
     in the compiled kernel (a ``lax.cond`` with both took minutes to compile
     for the V-A scenes).
     """
-    value = jax.vmap(residual)(x[idx], params)
+    value = batch(x[idx], params)
     # A non-finite row counts as violated, so that it reaches the cost as before.
     violated = jnp.any(~(value >= 0.0), axis=1)
     count = jnp.sum(violated)
@@ -524,12 +539,12 @@ def _linearize_impl(spec, x, penalty, data, scatter, size, nnz):
     grad = jnp.zeros(size)
     hess = jnp.zeros(nnz)
     raw = []
-    for (residual, kind, mode, capacity, run), (idx, params, weight), (run_idx, target) in zip(
+    for (residual, kind, mode, capacity, run, batch), (idx, params, weight), (run_idx, target) in zip(
         spec, data, scatter, strict=True
     ):
         if capacity:
             part, grad, hess, violation = _active_set_terms(
-                residual, kind, weight, mode, capacity, run, x, penalty, idx, params, grad, hess, target
+                residual, kind, weight, mode, capacity, run, batch, x, penalty, idx, params, grad, hess, target
             )
             cost = cost + part
             raw.append(violation)
@@ -550,8 +565,8 @@ def _linearize_impl(spec, x, penalty, data, scatter, size, nnz):
 def _cost_impl(spec, x, penalty, data):
     total = jnp.zeros(())
     objective = jnp.zeros(())
-    for (residual, kind, *_), (idx, params, weight) in zip(spec, data, strict=True):
-        value = jax.vmap(residual)(x[idx], params)
+    for (_, kind, *_, batch), (idx, params, weight) in zip(spec, data, strict=True):
+        value = batch(x[idx], params)
         if kind == "objective":
             part = weight * jnp.sum(value * value)
             objective = objective + part

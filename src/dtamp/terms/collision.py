@@ -57,6 +57,8 @@ from dtamp._collision import (
     capsule_box_distance,
     capsule_capsule_distance,
     capsule_halfspace_distance,
+    point_box_distance,
+    point_segment_distance,
 )
 from dtamp._collision_model import collision_model, point_box_distance_np
 from dtamp._robot import RobotModel, random_configurations
@@ -93,6 +95,74 @@ def _bf(v, c):
 
 
 _KERNELS: dict[str, Callable] = {"cc": _cc, "cb": _cb, "bb": _bb, "cf": _cf, "bf": _bf}
+
+
+# Lower bounds of the distances of the expensive kernels (the capsule-box
+# search over 43 candidate points, the box-box separating axes), a few
+# operations each: a box lies within |half| of its centre, a segment within
+# half its length of its midpoint. Capsule pairs are cheap enough exactly:
+# culling them measured slower.
+def _cb_bound(v, c):
+    a, b, rotation, center, half = v[0:3], v[3:6], v[6:15].reshape(3, 3), v[15:18], c[1:4]
+    sphere = point_segment_distance(center, a, b) - _length(half)
+    midpoint = point_box_distance(0.5 * (a + b), rotation, center, half) - 0.5 * _length(b - a)
+    return jnp.maximum(sphere, midpoint) - c[0]
+
+
+def _bb_bound(v, c):
+    rotation1, center1, half1 = v[0:9].reshape(3, 3), v[9:12], c[0:3]
+    rotation2, center2, half2 = v[12:21].reshape(3, 3), v[21:24], c[3:6]
+    return jnp.maximum(
+        point_box_distance(center1, rotation2, center2, half2) - _length(half1),
+        point_box_distance(center2, rotation1, center1, half1) - _length(half2),
+    )
+
+
+def _length(v):
+    return jnp.sqrt(jnp.sum(v * v))
+
+
+_BOUNDS: dict[str, Callable] = {"cb": _cb_bound, "bb": _bb_bound}
+
+#: The broad phase computes exact distances for this fraction of a family's
+#: pairs x samples at a time (more chunks when more are near; exact either
+#: way). Measured by bound: 0-1% of the capsule-box pairs of chain_5 and
+#: wall.yaml are near at the initial guess, 2-14% at the solutions.
+NEAR_FRACTION = 0.125
+
+
+def _culled_distances(kernel: str, geometry: jax.Array, constants: jax.Array, threshold: float) -> jax.Array:
+    """[I, P] distances of one kernel's pairs, exact where the bound is below ``threshold``.
+
+    Elsewhere the bound itself (>= threshold, and <= the distance) stands in:
+    the pairs it clears contribute nothing to the cubic penalty, so the cost
+    and the violations are exact. Near pairs are found with a bound of every
+    pair and computed ``NEAR_FRACTION`` of all at a time.
+    """
+    instances, count = geometry.shape[:2]
+    fn, bound = _KERNELS[kernel], _BOUNDS[kernel]
+    total = instances * count
+    capacity = int(np.ceil(NEAR_FRACTION * total))
+    if capacity >= total:
+        return jax.vmap(jax.vmap(fn), in_axes=(0, None))(geometry, constants).reshape(instances, count)
+    lower = jax.vmap(jax.vmap(bound), in_axes=(0, None))(geometry, constants).reshape(-1)
+    # 1e-6: the exact distances carry a 1e-9 regularization of their norms.
+    near = ~(lower > threshold + 1e-6)
+    found = jnp.sum(near)
+    chunks = -(-total // capacity)
+    order = jnp.nonzero(near, size=chunks * capacity, fill_value=0)[0]
+    flat = geometry.reshape(total, -1)
+
+    def chunk(state):
+        c, values = state
+        picked = jax.lax.dynamic_slice(order, (c * capacity,), (capacity,))
+        exact = jax.vmap(fn)(flat[picked], constants[picked % count])
+        valid = c * capacity + jnp.arange(capacity) < found
+        # Padding goes out of range and is dropped.
+        return c + 1, values.at[jnp.where(valid, picked, total)].set(exact, mode="drop")
+
+    _, values = jax.lax.while_loop(lambda s: s[0] * capacity < found, chunk, (jnp.zeros((), jnp.int32), lower))
+    return values.reshape(instances, count)
 
 
 # ---------------------------------------------------------------------------
@@ -259,6 +329,22 @@ class _FamilySpec:
             return jnp.ones(())
         w = local[local.shape[0] - self.switch_weights :]
         return jnp.prod(hand_switch(w))
+
+    def batch_value(self, local: jax.Array, p: dict) -> jax.Array:
+        """``value`` of every instance ([I, L] locals), with the broad phase."""
+        geometry = jax.vmap(self.geometry)(local, p)
+        parts = []
+        for kernel, gather in self.pairs.gathers.items():
+            constants = jnp.asarray(self.pairs.constants[kernel])
+            if kernel in _BOUNDS:
+                values = _culled_distances(kernel, geometry[:, gather], constants, self.margin)
+            else:
+                values = jax.vmap(jax.vmap(_KERNELS[kernel]), in_axes=(0, None))(geometry[:, gather], constants)
+            parts.append(values.reshape(local.shape[0], -1))
+        d = jnp.concatenate(parts, axis=1) - self.margin
+        if not self.switch_weights:
+            return d
+        return jnp.where(self.pairs.switched[None, :], jax.vmap(self.switch)(local)[:, None] * d, d)
 
     def value(self, local: jax.Array, p: dict) -> jax.Array:
         d = _pair_values(self.pairs, self.geometry(local, p)) - self.margin
@@ -449,6 +535,9 @@ class _Builder:
                 times=np.array(times),
                 key=repr((key, margin, len(self.scene.obstacles), self.floor, tuple(self.samples))),
                 linearize=spec.linearize,
+                # The broad phase, where the family has pairs to cull (a
+                # resting object touches its surface: nothing to cull).
+                batch_residual=spec.batch_value if active_set and _BOUNDS.keys() & spec.pairs.gathers.keys() else None,
                 # Object-object and object-environment rows are cheap, and a
                 # resting object touches its surface: no active set for them.
                 active_fraction=ACTIVE_FRACTION if active_set else None,
