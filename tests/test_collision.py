@@ -269,8 +269,8 @@ def test_collision_linearization_matches_finite_differences():
 def test_active_set_linearization_equals_the_full_one(monkeypatch):
     """Differentiating only violated collision instances gives the same cost, J^T r and J^T J.
 
-    Checked at a point where few instances are violated (the active-set
-    branch) and one where most are (the branch that differentiates all).
+    Checked at a point where few instances are violated (one chunk of
+    ``ACTIVE_FRACTION``) and at points where many are (several chunks).
     """
     scene = dtamp.load_scene(REPO / "scenes" / "paper" / "chain_1.yaml")
     active = dtamp.build_problem(scene)
@@ -281,7 +281,7 @@ def test_active_set_linearization_equals_the_full_one(monkeypatch):
     rng = np.random.default_rng(5)
     x0 = initial_guess(active)
     branches = set()
-    for scale in (0.3, 1.0):
+    for scale in (0.01, 0.3, 1.0):
         x = x0 + rng.normal(0.0, scale, x0.size)
         for fam, (idx, params, _) in zip(active.families, active._data, strict=True):
             if fam.active_fraction:

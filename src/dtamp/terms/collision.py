@@ -259,11 +259,14 @@ def _pair_linearization(pairs: _Pairs, geometry: jax.Array, geometry_jac: jax.Ar
 
 
 #: Robot collision instances (sample times) are mostly clear of contact: only those
-#: with a pair closer than its margin are differentiated, while they number at
-#: most this fraction of the family (all instances otherwise). Measured on
-#: wall.yaml and chain_5: on average 1-17% of a robot family's instances are
-#: violated during a solve, at most 78% in the first iterations of wall.yaml.
-ACTIVE_FRACTION = 0.125
+#: with a pair closer than its margin are differentiated, this fraction of the
+#: family at a time (as many chunks as needed). Measured on wall.yaml and
+#: chain_5: on average 1-17% of a robot family's instances are violated during
+#: a solve, at most 78% in the first iterations of wall.yaml, and near the
+#: solution only a few (chain_5: 0-11 of 297-495). Chunks of 1/8 made every
+#: chain_5 linearization at its solution cost 19 ms, of 1/32 13 ms (solve
+#: 6.0-6.2 -> 5.2 s; wall.yaml unchanged, 2.1-2.3 s).
+ACTIVE_FRACTION = 1 / 32
 
 #: A robot's hand may touch an object from this weight on (fully from 1/2,
 #: the weight of holding); ``dtamp check`` exempts the hand from the same one.
