@@ -37,7 +37,10 @@ pair's distance with respect to the few geometry values it reads. That is
 one geometry Jacobian per instance instead of one pass through every pair
 per variable. Only the sample times with a violated pair are differentiated
 (``ACTIVE_FRACTION``; exact, since satisfied rows add nothing to the cubic
-penalty).
+penalty). The values themselves (the line search's cost, the search for
+violated instances) go through a broad phase: capsule-box and box-box pairs
+are bounded first and computed exactly only when the bound is within the
+margin (``batch_value``, ``NEAR_FRACTION``; exact for the same reason).
 """
 
 from __future__ import annotations
