@@ -394,6 +394,27 @@ def test_check_finds_penetration_when_collisions_are_off(tmp_path):
     assert not report.ok and report.worst["collision"] == pytest.approx(worst)
 
 
+def test_chain_4_with_collisions_hands_over_three_times(tmp_path):
+    """Four arms, collisions on: three handovers between neighbours, a plan the mesh check passes.
+
+    With every grasp starting at the block's centre this scene stalled at
+    2.3 mm (two neighbours' grippers on one end); it ships with
+    ``solver.grasp_init: alternate``.
+    """
+    scene = dtamp.load_scene(REPO / "scenes" / "paper" / "chain_4.yaml")
+    assert scene.collision.enabled
+    result = dtamp.solve(scene)
+    assert result.report.converged, result.report.status
+    assert [(h.source, h.target) for h in result.handovers] == [
+        ("ur5_1", "ur5_2"),
+        ("ur5_2", "ur5_3"),
+        ("ur5_3", "ur5_4"),
+    ]
+    result.save(tmp_path)
+    report = check_result(tmp_path)
+    assert report.ok, report.describe()
+
+
 def test_chain_3_with_collisions_passes_the_mesh_check(tmp_path):
     scene = dtamp.load_scene(REPO / "scenes" / "paper" / "chain_3.yaml")
     assert scene.collision.enabled

@@ -152,6 +152,7 @@ CASES = [
     ("weight rate upper missing", _set(["weight_rate"], {"lower": -0.5}), "weight_rate.upper", "missing required"),
     ("unknown object_init", _set(["solver"], {"object_init": "random"}), "solver.object_init", "'windows'"),
     ("unknown weight_init", _set(["solver"], {"weight_init": "random"}), "solver.weight_init", "'reach'"),
+    ("unknown grasp_init", _set(["solver"], {"grasp_init": "ends"}), "solver.grasp_init", "'alternate'"),
 ]
 
 

@@ -203,3 +203,24 @@ def test_reach_weight_initialization_leaves_resting_objects_unheld():
     assert moving.any() and (~moving).any()
     np.testing.assert_allclose(weights[~moving], 0.0)
     np.testing.assert_allclose(weights[moving], 1.0)  # one robot, one moving block per segment
+
+
+def test_alternate_grasp_initialization_spreads_neighbours_along_the_block():
+    """``solver.grasp_init: alternate``: arms in scene order start at +1/2, -1/2, ... of the offset
+    bound on every object; a drawer holds its contents without a grasp offset."""
+    from dtamp.terms.grasp import delta_bounds
+
+    scene = dtamp.load_scene(SCENES / "paper" / "chain_4.yaml")
+    assert scene.solver.grasp_init == "alternate"
+    problem = dtamp.build_problem(scene)
+    delta = initial_guess(problem)[problem.layout.delta][:, 0]
+    half = delta_bounds(scene.objects[0])[1]
+    np.testing.assert_allclose(delta, [0.5 * half, -0.5 * half, 0.5 * half, -0.5 * half])
+    centred = dtamp.build_problem(dtamp.load_scene(SCENES / "paper" / "chain_4.yaml", ["solver.grasp_init=center"]))
+    assert not initial_guess(centred)[centred.layout.delta].any()
+    drawer = dtamp.load_scene(SCENES / "paper" / "drawer.yaml", ["solver.grasp_init=alternate"])
+    problem = dtamp.build_problem(drawer)
+    delta = initial_guess(problem)[problem.layout.delta]
+    (cabinet,) = drawer.drawers
+    assert not delta[cabinet.robot].any()
+    assert delta[1 - cabinet.robot].min() > 0

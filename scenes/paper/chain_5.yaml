@@ -28,3 +28,12 @@ objects:
     goal: {position: [5.25, 0.45, 0.03], rpy: [1.5707963267948966, 0.0, 0.0]}
 surfaces:
   - {name: floor, height: 0.0}
+solver:
+  # With collision avoidance on, neighbours' grippers must both fit on the
+  # block at a handover: they start at alternating halves of it, and the
+  # robots-only warm-up (which pulls every arm onto the block's straight
+  # initial path) is skipped. With the defaults chain_4 and chain_5 stall at
+  # 2.3 mm (docs/method.md, Initialization). benchmarks/table1.py, collisions
+  # off as in the paper's Table I, resets both to the defaults.
+  grasp_init: alternate
+  warmup_iterations: 0

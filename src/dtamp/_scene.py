@@ -223,6 +223,10 @@ class SolverSettings:
     # "reach": in each segment an object moves in the initial guess, the
     # robots that can reach it there share it, the others start at 0.
     weight_init: str = "uniform"
+    # Grasp offsets delta_ij along the object's long axis: "center" (all 0),
+    # or "alternate": robots in scene order at +1/2, -1/2, +1/2... of the
+    # offset bound, so that two grippers of a handover start apart.
+    grasp_init: str = "center"
     fix_robot_start: bool = True
     # Reject scenes whose start or goal poses no robot can reach (a quick
     # upper bound on each arm's reach, see RobotModel.reach).
@@ -492,6 +496,8 @@ def _read_dataclass(reader: _Reader, node: Any, field: str, cls: type) -> Any:
         raise reader.fail(_join(field, "object_init"), "must be 'linear', 'windows' or 'hold_then_goal'")
     if cls is SolverSettings and result.weight_init not in ("uniform", "reach"):
         raise reader.fail(_join(field, "weight_init"), "must be 'uniform' or 'reach'")
+    if cls is SolverSettings and result.grasp_init not in ("center", "alternate"):
+        raise reader.fail(_join(field, "grasp_init"), "must be 'center' or 'alternate'")
     if cls is CollisionSettings and result.samples_per_segment < 2:
         raise reader.fail(_join(field, "samples_per_segment"), "must be >= 2 (both ends of every segment)")
     if cls is SolverSettings and result.initial_weight > 1.0:

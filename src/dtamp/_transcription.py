@@ -684,12 +684,35 @@ def initial_guess(problem: Problem) -> np.ndarray:
 
     for j, obj in enumerate(scene.objects):
         x[layout.theta[:, j]] = top_down_theta(obj)
+    if scene.solver.grasp_init == "alternate":
+        x[layout.delta] = _alternate_offsets(scene)
     if layout.orientation.size:
         x[layout.orientation] = 1.0 / layout.orientation.shape[-1]
     return x
 
 
 #: Radius (m) of the ball around a point in which a robot's sampled
+def _alternate_offsets(scene: Scene) -> np.ndarray:
+    """``solver.grasp_init: alternate``: [robots, objects] initial grasp offsets delta_ij.
+
+    A handover needs two grippers on one object at once. Started at the same
+    offset, the robot-robot collision rows push them apart in the angle theta
+    as readily as along the object, and a chain of handovers can stall with
+    two neighbours on one end (chain_4 and chain_5 with collisions did). So
+    the manipulators (drawers excluded), in scene order, start at alternating
+    halves: +1/2, -1/2, +1/2... of the offset bound.
+    """
+    from dtamp.terms.grasp import delta_bounds
+
+    drawers = {d.robot for d in scene.drawers}
+    sign = np.ones(len(scene.robots))
+    arms = [i for i in range(len(scene.robots)) if i not in drawers]
+    sign[arms] = np.where(np.arange(len(arms)) % 2 == 0, 1.0, -1.0)
+    sign[list(drawers)] = 0.0
+    half = np.array([delta_bounds(obj)[1] for obj in scene.objects])
+    return 0.5 * sign[:, None] * half[None, :]
+
+
 #: end-effector positions are counted (``solver.weight_init: reach``).
 REACH_RADIUS = 0.1
 
