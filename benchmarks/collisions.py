@@ -16,7 +16,6 @@ Writes ``benchmarks/collisions.json``.
 
 from __future__ import annotations
 
-import dataclasses
 import json
 import platform
 import sys
@@ -34,7 +33,10 @@ def measure(path: str, collisions: bool) -> dict:
     from dtamp._transcription import initial_guess
 
     scene = dtamp.load_scene(ROOT / path)
-    scene = scene.replace(collision=dataclasses.replace(scene.collision, enabled=collisions))
+    if not collisions:
+        from _common import without_collisions
+
+        scene = without_collisions(scene)
     problem = dtamp.build_problem(scene)
     compile_s = problem.compile()
     x = initial_guess(problem)

@@ -40,21 +40,9 @@ def worker(arms: int, repeats: int) -> dict:
 
     scene = dtamp.load_scene(ROOT / "scenes" / "paper" / f"chain_{arms}.yaml")
     if os.environ.get("DTAMP_BENCH_COLLISIONS") == "off":
-        import dataclasses
+        from _common import without_collisions
 
-        # The scenes' grasp_init and warmup_iterations are their settings for
-        # collision avoidance (room for two grippers at a handover); without
-        # it the defaults are better (measured: chain_4 103 iterations with
-        # them, 170 without; chain_5 86 and not converged).
-        from dtamp._scene import SolverSettings
-
-        defaults = SolverSettings()
-        scene = scene.replace(
-            collision=dataclasses.replace(scene.collision, enabled=False),
-            solver=dataclasses.replace(
-                scene.solver, grasp_init=defaults.grasp_init, warmup_iterations=defaults.warmup_iterations
-            ),
-        )
+        scene = without_collisions(scene)
     problem = dtamp.build_problem(scene)
     result = dtamp.solve(scene, problem=problem)
     first = time.time() - start
