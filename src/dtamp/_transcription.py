@@ -691,7 +691,6 @@ def initial_guess(problem: Problem) -> np.ndarray:
     return x
 
 
-#: Radius (m) of the ball around a point in which a robot's sampled
 def _alternate_offsets(scene: Scene) -> np.ndarray:
     """``solver.grasp_init: alternate``: [robots, objects] initial grasp offsets delta_ij.
 
@@ -713,6 +712,7 @@ def _alternate_offsets(scene: Scene) -> np.ndarray:
     return 0.5 * sign[:, None] * half[None, :]
 
 
+#: Radius (m) of the ball around a point in which a robot's sampled
 #: end-effector positions are counted (``solver.weight_init: reach``).
 REACH_RADIUS = 0.1
 
