@@ -108,10 +108,30 @@ def _targets(folder: Path):
         for sy in (-1, 1)
         for sz in (-1, 1)
     ]
-    centre = block[:3, 3]
-    position = centre + np.array([0.35, -1.9, 1.1])
-    look_at = centre + np.array([0.45, 0.0, -0.15])
-    return plan, t, position, look_at, robots, np.asarray(corners)[:, :3]
+    corners = np.asarray(corners)[:, :3]
+    position, look_at = _frame([*corners, *(p[:3] for points in robots.values() for p in points)])
+    return plan, t, position, look_at, robots, corners
+
+
+def _frame(points) -> tuple[np.ndarray, np.ndarray]:
+    """A camera from the front-left, above, that keeps every point inside the picture's free part
+    (left of the side panel, below the toolbar), as close as that allows."""
+    points = np.asarray(points, float)
+    look_at = 0.5 * (points.min(axis=0) + points.max(axis=0))
+    direction = np.array([0.35, -1.9, 1.1]) / np.linalg.norm([0.35, -1.9, 1.1])
+    for distance in np.linspace(1.5, 6.0, 46):
+        position = look_at + distance * direction
+        camera = Camera(position, look_at, (0, 0, WIDTH, HEIGHT))
+        uv = np.array([camera.project(p) for p in points])
+        margin = 20
+        if (
+            uv[:, 0].min() > 5 + margin
+            and uv[:, 0].max() < FREE_RIGHT - margin
+            and uv[:, 1].min() > FREE_TOP + margin
+            and uv[:, 1].max() < HEIGHT - margin
+        ):
+            break
+    return position, look_at
 
 
 def _check_picture(image: np.ndarray, camera: Camera, robots, corners) -> dict[str, float]:
