@@ -370,7 +370,7 @@ class _FamilySpec:
                     return self.source_geometry(source, v, p)
 
                 geom, jac = fn(value), jax.jacfwd(fn)(value)
-                local_jac = (jac[:, None, :] * weights[None, :, None]).reshape(source.size, hi - lo)
+                local_jac = _hermite.chain_rows(weights, jac)
                 block = jnp.zeros((source.size, width)).at[:, lo:hi].set(local_jac)
             else:
                 geom = self.source_geometry(source, None, p)
