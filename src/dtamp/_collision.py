@@ -59,10 +59,22 @@ __all__ = [
 BOX_SMOOTHING = 5e-4
 
 Vec3 = Float[Array, "3"]
+#: Points with trailing batch axes, components first.
+Points = Float[Array, "3 *batch"]
+EndValues = Float[Array, "2 *batch"]
 
 
 def _norm(v: jax.Array) -> jax.Array:
     return jnp.sqrt(jnp.sum(v * v, axis=-1) + 1e-18)
+
+
+def _dot(u: jax.Array, v: jax.Array) -> jax.Array:
+    """Dot product over the leading (component) axis, so that batches may trail.
+
+    Written out: XLA's CPU reduction over a leading axis of 3 measured ten
+    times slower than these element-wise products.
+    """
+    return u[0] * v[0] + u[1] * v[1] + u[2] * v[2]
 
 
 def point_segment_distance(p: Vec3, a: Vec3, b: Vec3) -> jax.Array:
@@ -81,15 +93,17 @@ def point_box_distance(p: Vec3, rotation: Float[Array, "3 3"], center: Vec3, hal
     return outside + inside
 
 
-def segment_closest_parameters(a1: Vec3, b1: Vec3, a2: Vec3, b2: Vec3) -> tuple[jax.Array, jax.Array]:
+def segment_closest_parameters(a1: Points, b1: Points, a2: Points, b2: Points) -> tuple[jax.Array, jax.Array]:
     """Parameters (s, t) in [0, 1]^2 of the closest points of two segments.
 
     Ericson, Real-Time Collision Detection, 5.1.9, written without branches;
-    degenerate segments (points) and parallel segments are handled.
+    degenerate segments (points) and parallel segments are handled. Points
+    may carry trailing batch axes (``[3, ...]``, components first), as in
+    :func:`capsule_capsule_distance`.
     """
     d1, d2, r = b1 - a1, b2 - a2, a1 - a2
-    a, e, f = jnp.dot(d1, d1), jnp.dot(d2, d2), jnp.dot(d2, r)
-    c, b = jnp.dot(d1, r), jnp.dot(d1, d2)
+    a, e, f = _dot(d1, d1), _dot(d2, d2), _dot(d2, r)
+    c, b = _dot(d1, r), _dot(d1, d2)
     tiny = 1e-12
     denom = a * e - b * b
     safe_a, safe_e = jnp.maximum(a, tiny), jnp.maximum(e, tiny)
@@ -107,14 +121,21 @@ def segment_closest_parameters(a1: Vec3, b1: Vec3, a2: Vec3, b2: Vec3) -> tuple[
     return s, t
 
 
-def capsule_capsule_distance(a1: Vec3, b1: Vec3, r1: jax.Array, a2: Vec3, b2: Vec3, r2: jax.Array) -> jax.Array:
+def capsule_capsule_distance(a1: Points, b1: Points, r1: jax.Array, a2: Points, b2: Points, r2: jax.Array) -> jax.Array:
     """Signed distance between two capsules (spheres when a == b).
 
     Closed form: the closest points of the two axes, found on constants and
     differentiated at fixed parameters (exact by the envelope theorem).
+
+    Points are ``[3]`` or ``[3, ...]`` with trailing batch axes (components
+    first, radii broadcasting against the batch): a whole family's pairs
+    then run as a few long element-wise operations, about three times
+    faster on the CPU than ``vmap`` over ``[N, 3]`` points, whose dot
+    products of length 3 XLA does not vectorize.
     """
     s, t = jax.lax.stop_gradient(segment_closest_parameters(a1, b1, a2, b2))
-    return _norm(a1 + s * (b1 - a1) - a2 - t * (b2 - a2)) - r1 - r2
+    gap = a1 + s * (b1 - a1) - a2 - t * (b2 - a2)
+    return jnp.sqrt(_dot(gap, gap) + 1e-18) - r1 - r2
 
 
 _PAIR_I = np.array([0, 0, 1])
@@ -179,15 +200,16 @@ def capsule_box_distance(
     return point_box_distance(a + t * (b - a), rotation, center, half) - radius
 
 
-def capsule_halfspace_distance(
-    a: Vec3, b: Vec3, radius: jax.Array, normal: Vec3, offset: jax.Array
-) -> Float[Array, "2"]:
+def capsule_halfspace_distance(a: Points, b: Points, radius: jax.Array, normal: Vec3, offset: jax.Array) -> EndValues:
     """Signed distances of both capsule ends to ``normal . x = offset``.
 
     Two values: the minimum over the segment is at one of its ends, and two
     smooth rows serve a least-squares solver better than their minimum.
+    Ends may be ``[3, ...]`` with trailing batch axes (``[2, ...]`` out), as
+    in :func:`capsule_capsule_distance`.
     """
-    return jnp.stack([jnp.dot(normal, a), jnp.dot(normal, b)]) - offset - radius
+    n = jnp.reshape(normal, normal.shape + (1,) * (jnp.ndim(a) - 1))
+    return jnp.stack([_dot(n, a), _dot(n, b)]) - offset - radius
 
 
 def box_halfspace_distance(

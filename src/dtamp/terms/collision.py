@@ -98,6 +98,11 @@ def _bf(v, c):
 
 
 _KERNELS: dict[str, Callable] = {"cc": _cc, "cb": _cb, "bb": _bb, "cf": _cf, "bf": _bf}
+#: Kernels whose code also runs on whole batches, components first
+#: (``v`` of shape [k, P, I]): the values of all pairs x samples as a few
+#: long element-wise operations instead of ``vmap`` (see
+#: :func:`dtamp._collision.capsule_capsule_distance`).
+_COMPONENT_FIRST = frozenset({"cc", "cf"})
 
 
 # Lower bounds of the distances of the expensive kernels (the capsule-box
@@ -344,6 +349,9 @@ class _FamilySpec:
             constants = jnp.asarray(self.pairs.constants[kernel])
             if kernel in _BOUNDS:
                 values = _culled_distances(kernel, geometry[:, gather], constants, self.margin)
+            elif kernel in _COMPONENT_FIRST:
+                # Out [P, I] or [rows, P, I]; transposed, the order vmap over (I, P) gives.
+                values = _KERNELS[kernel](geometry.T[gather.T], constants.T[:, :, None]).T
             else:
                 values = jax.vmap(jax.vmap(_KERNELS[kernel]), in_axes=(0, None))(geometry[:, gather], constants)
             parts.append(values.reshape(local.shape[0], -1))
@@ -541,9 +549,9 @@ class _Builder:
                 times=np.array(times),
                 key=repr((key, margin, len(self.scene.obstacles), self.floor, tuple(self.samples))),
                 linearize=spec.linearize,
-                # The broad phase, where the family has pairs to cull (a
-                # resting object touches its surface: nothing to cull).
-                batch_residual=spec.batch_value if active_set and _BOUNDS.keys() & spec.pairs.gathers.keys() else None,
+                # The broad phase and the batched kernels (a resting object
+                # touches its surface: nothing to cull, and its rows are few).
+                batch_residual=spec.batch_value if active_set else None,
                 # Object-object and object-environment rows are cheap, and a
                 # resting object touches its surface: no active set for them.
                 active_fraction=ACTIVE_FRACTION if active_set else None,
