@@ -270,7 +270,9 @@ def test_active_set_linearization_equals_the_full_one(monkeypatch):
     """Differentiating only violated collision instances gives the same cost, J^T r and J^T J.
 
     Checked at a point where few instances are violated (one chunk of
-    ``ACTIVE_FRACTION``) and at points where many are (several chunks).
+    ``ACTIVE_FRACTION``) and at points where many are (several chunks), both
+    right after a cost evaluation at another point (the violated instances
+    must be found anew) and after one at the same point (they are reused).
     """
     scene = dtamp.load_scene(REPO / "scenes" / "paper" / "chain_1.yaml")
     active = dtamp.build_problem(scene)
@@ -289,12 +291,14 @@ def test_active_set_linearization_equals_the_full_one(monkeypatch):
                 count = int((values.min(axis=1) < 0).sum())
                 if count:
                     branches.add(count <= np.ceil(fam.active_fraction * fam.instances))
-        cost_a, grad_a, hess_a, viol_a = active.linearize(x, (1e3, 1e6))
         cost_f, grad_f, hess_f, viol_f = full.linearize(x, (1e3, 1e6))
-        np.testing.assert_allclose(cost_a, cost_f, rtol=1e-12)
-        np.testing.assert_allclose(grad_a, grad_f, rtol=1e-10, atol=1e-10 * np.abs(grad_f).max())
-        np.testing.assert_allclose(hess_a, hess_f, rtol=1e-10, atol=1e-10 * np.abs(hess_f).max())
-        assert viol_a == pytest.approx(viol_f)
+        for last_cost_at in (x0, x):
+            active.cost(last_cost_at, (1e3, 1e6))
+            cost_a, grad_a, hess_a, viol_a = active.linearize(x, (1e3, 1e6))
+            np.testing.assert_allclose(cost_a, cost_f, rtol=1e-12)
+            np.testing.assert_allclose(grad_a, grad_f, rtol=1e-10, atol=1e-10 * np.abs(grad_f).max())
+            np.testing.assert_allclose(hess_a, hess_f, rtol=1e-10, atol=1e-10 * np.abs(hess_f).max())
+            assert viol_a == pytest.approx(viol_f)
     assert branches == {True, False}
 
 

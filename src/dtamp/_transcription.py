@@ -261,6 +261,11 @@ class Problem:
         )
         self._cost: Callable[..., Any] = jax.jit(functools.partial(_cost_impl, self._spec))
         self._compiled = False
+        # The point of the last cost evaluation and the violated instances
+        # of the active-set families there (device arrays): the linearization
+        # that follows an accepted line-search step reuses them instead of
+        # evaluating those families' values again.
+        self._last_cost: tuple[np.ndarray, tuple] | None = None
 
     # -- structure ---------------------------------------------------------
     def _analyse(self) -> None:
@@ -361,10 +366,12 @@ class Problem:
             return 0.0
         start = time.perf_counter()
         x, penalty = jnp.zeros(self.size), jnp.ones(2)
+        families = zip(self.families, self._spec, strict=True)
+        violated = tuple(np.zeros(f.instances, dtype=bool) for f, spec in families if spec[3])
         loaded = _kernel_cache.load_or_export(
             self._kernel_key(),
             {
-                "linearize": (self._linearize, (x, penalty, self._data, self._scatter)),
+                "linearize": (self._linearize, (x, penalty, self._data, self._scatter, violated)),
                 "cost": (self._cost, (x, penalty, self._data)),
             },
         )
@@ -412,16 +419,20 @@ class Problem:
 
     def linearize(self, x: np.ndarray, penalty: tuple[float, float]) -> tuple[float, np.ndarray, np.ndarray, dict]:
         """Cost ||r||^2, gradient J^T r, lower triangle of J^T J (CSC pattern) and violations."""
+        x = np.asarray(x, dtype=np.float64)
+        if self._last_cost is None or not np.array_equal(self._last_cost[0], x):
+            self.cost(x, penalty)
+        assert self._last_cost is not None
         cost, grad, hess, raw = self._linearize(
-            np.asarray(x, dtype=np.float64), np.asarray(penalty, dtype=np.float64), self._data, self._scatter
+            x, np.asarray(penalty, dtype=np.float64), self._data, self._scatter, self._last_cost[1]
         )
         return float(cost), np.asarray(grad), np.asarray(hess), self._violations(raw)
 
     def cost(self, x: np.ndarray, penalty: tuple[float, float]) -> tuple[float, float]:
         """(total cost, objective part) at x."""
-        total, objective = self._cost(
-            np.asarray(x, dtype=np.float64), np.asarray(penalty, dtype=np.float64), self._data
-        )
+        x = np.asarray(x, dtype=np.float64)
+        total, objective, violated = self._cost(x, np.asarray(penalty, dtype=np.float64), self._data)
+        self._last_cost = (x.copy(), violated)
         return float(total), float(objective)
 
     def _violations(self, raw: tuple) -> dict[str, float]:
@@ -501,17 +512,18 @@ def _accumulate(terms, grad, hess, run_idx, target):
     return jnp.sum(r * r), grad, hess
 
 
-def _active_set_terms(residual, kind, weight, mode, capacity, run, batch, x, penalty, idx, params, grad, hess, target):
+def _active_set_terms(
+    residual, kind, weight, mode, capacity, run, violated, x, penalty, idx, params, grad, hess, target
+):
     """Linearize only the instances with a violated row, ``capacity`` at a time.
 
+    ``violated`` comes from the cost evaluation at the same point
+    (:func:`_cost_impl`), so the family's values are not evaluated twice.
     Usually one chunk holds them all; a loop rather than a second branch
     that differentiates every instance keeps one copy of the Jacobian code
     in the compiled kernel (a ``lax.cond`` with both took minutes to compile
     for the V-A scenes).
     """
-    value = batch(x[idx], params)
-    # A non-finite row counts as violated, so that it reaches the cost as before.
-    violated = jnp.any(~(value >= 0.0), axis=1)
     count = jnp.sum(violated)
     instances = idx.shape[0]
     chunks = -(-instances // capacity)
@@ -519,32 +531,35 @@ def _active_set_terms(residual, kind, weight, mode, capacity, run, batch, x, pen
     order = jnp.nonzero(violated, size=chunks * capacity, fill_value=0)[0]
 
     def chunk(state):
-        c, cost, grad, hess = state
+        c, cost, worst, grad, hess = state
         active = jax.lax.dynamic_slice(order, (c * capacity,), (capacity,))
         valid = (c * capacity + jnp.arange(capacity) < count)[:, None]
         sub = jax.tree_util.tree_map(lambda a: a[active], params)
         chunk_value, r, jac = _family_terms(residual, kind, weight, mode, x, penalty, idx[active], sub)
         r, jac = jnp.where(valid, r, 0.0), jnp.where(valid[:, :, None], jac, 0.0)
+        # Satisfied instances add no violation, so the largest is among these.
+        worst = jnp.maximum(worst, jnp.max(jnp.where(valid, jnp.maximum(0.0, -chunk_value), 0.0)))
         # Each active instance is a run of its own, with its run's targets.
         part, grad, hess = _accumulate((chunk_value, r, jac), grad, hess, idx[active], target[active // run])
-        return c + 1, cost + part, grad, hess
+        return c + 1, cost + part, worst, grad, hess
 
-    state = (jnp.zeros((), jnp.int32), jnp.zeros(()), grad, hess)
-    _, cost, grad, hess = jax.lax.while_loop(lambda s: s[0] * capacity < count, chunk, state)
-    return cost, grad, hess, jnp.max(jnp.maximum(0.0, -value))
+    state = (jnp.zeros((), jnp.int32), jnp.zeros(()), jnp.zeros(()), grad, hess)
+    _, cost, worst, grad, hess = jax.lax.while_loop(lambda s: s[0] * capacity < count, chunk, state)
+    return cost, grad, hess, worst
 
 
-def _linearize_impl(spec, x, penalty, data, scatter, size, nnz):
+def _linearize_impl(spec, x, penalty, data, scatter, violated, size, nnz):
     cost = jnp.zeros(())
     grad = jnp.zeros(size)
     hess = jnp.zeros(nnz)
     raw = []
-    for (residual, kind, mode, capacity, run, batch), (idx, params, weight), (run_idx, target) in zip(
+    masks = iter(violated)
+    for (residual, kind, mode, capacity, run, _), (idx, params, weight), (run_idx, target) in zip(
         spec, data, scatter, strict=True
     ):
         if capacity:
             part, grad, hess, violation = _active_set_terms(
-                residual, kind, weight, mode, capacity, run, batch, x, penalty, idx, params, grad, hess, target
+                residual, kind, weight, mode, capacity, run, next(masks), x, penalty, idx, params, grad, hess, target
             )
             cost = cost + part
             raw.append(violation)
@@ -563,10 +578,15 @@ def _linearize_impl(spec, x, penalty, data, scatter, size, nnz):
 
 
 def _cost_impl(spec, x, penalty, data):
+    """Total cost, its objective part and, per active-set family, its violated instances."""
     total = jnp.zeros(())
     objective = jnp.zeros(())
-    for (_, kind, *_, batch), (idx, params, weight) in zip(spec, data, strict=True):
+    violated = []
+    for (_, kind, _, capacity, _, batch), (idx, params, weight) in zip(spec, data, strict=True):
         value = batch(x[idx], params)
+        if capacity:
+            # A non-finite row counts as violated, so that it reaches the cost.
+            violated.append(jnp.any(~(value >= 0.0), axis=1))
         if kind == "objective":
             part = weight * jnp.sum(value * value)
             objective = objective + part
@@ -575,7 +595,7 @@ def _cost_impl(spec, x, penalty, data):
         else:
             part = weight * penalty[1] * jnp.sum(jnp.maximum(0.0, -value) ** 3)
         total = total + part
-    return total, objective
+    return total, objective, tuple(violated)
 
 
 def _run_length(indices: np.ndarray) -> int:
