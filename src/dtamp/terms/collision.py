@@ -135,17 +135,24 @@ _BOUNDS: dict[str, Callable] = {"cb": _cb_bound, "bb": _bb_bound}
 #: The broad phase computes exact distances for this fraction of a family's
 #: pairs x samples at a time (more chunks when more are near; exact either
 #: way). Measured by bound: 0-1% of the capsule-box pairs of chain_5 and
-#: wall.yaml are near at the initial guess, 2-14% at the solutions.
-NEAR_FRACTION = 0.125
+#: wall.yaml are near at the initial guess, 2-14% at the solutions, and at
+#: chain_5's solution 8 of 3080 once the held hands are left out. A chunk
+#: costs the same however few pairs it holds: 1/8 made chain_5's
+#: object_collision values cost 1.8 ms at the solution, 1/32 1.0 ms.
+NEAR_FRACTION = 0.03125
 
 
-def _culled_distances(kernel: str, geometry: jax.Array, constants: jax.Array, threshold: float) -> jax.Array:
+def _culled_distances(
+    kernel: str, geometry: jax.Array, constants: jax.Array, threshold: float, ignored: jax.Array | None = None
+) -> jax.Array:
     """[I, P] distances of one kernel's pairs, exact where the bound is below ``threshold``.
 
     Elsewhere the bound itself (>= threshold, and <= the distance) stands in:
     the pairs it clears contribute nothing to the cubic penalty, so the cost
     and the violations are exact. Near pairs are found with a bound of every
-    pair and computed ``NEAR_FRACTION`` of all at a time.
+    pair and computed ``NEAR_FRACTION`` of all at a time. Pairs marked in
+    ``ignored`` ([I, P]; rows the caller multiplies by zero) get ``threshold``
+    and are never computed.
     """
     instances, count = geometry.shape[:2]
     fn, bound = _KERNELS[kernel], _BOUNDS[kernel]
@@ -156,6 +163,9 @@ def _culled_distances(kernel: str, geometry: jax.Array, constants: jax.Array, th
     lower = jax.vmap(jax.vmap(bound), in_axes=(0, None))(geometry, constants).reshape(-1)
     # 1e-6: the exact distances carry a 1e-9 regularization of their norms.
     near = ~(lower > threshold + 1e-6)
+    if ignored is not None:
+        near = near & ~ignored.reshape(-1)
+        lower = jnp.where(ignored.reshape(-1), threshold, lower)
     found = jnp.sum(near)
     chunks = -(-total // capacity)
     order = jnp.nonzero(near, size=chunks * capacity, fill_value=0)[0]
@@ -344,11 +354,20 @@ class _FamilySpec:
     def batch_value(self, local: jax.Array, p: dict) -> jax.Array:
         """``value`` of every instance ([I, L] locals), with the broad phase."""
         geometry = jax.vmap(self.geometry)(local, p)
-        parts = []
+        # 1 - omega per instance. Where it is 0 (the hand holds the object, or
+        # is about to) a switched row is 0 whatever the distance: those
+        # pairs, the nearest ones, are left out of the broad phase's exact work.
+        factor = jax.vmap(self.switch)(local) if self.switch_weights else None
+        parts, row = [], 0
         for kernel, gather in self.pairs.gathers.items():
             constants = jnp.asarray(self.pairs.constants[kernel])
+            switched = self.pairs.switched[row : row + gather.shape[0]]
+            row += gather.shape[0] * (2 if kernel == "cf" else 1)
             if kernel in _BOUNDS:
-                values = _culled_distances(kernel, geometry[:, gather], constants, self.margin)
+                ignored = None
+                if factor is not None and switched.any():
+                    ignored = jnp.asarray(switched)[None, :] & (factor[:, None] == 0.0)
+                values = _culled_distances(kernel, geometry[:, gather], constants, self.margin, ignored)
             elif kernel in _COMPONENT_FIRST:
                 # Out [P, I] or [rows, P, I]; transposed, the order vmap over (I, P) gives.
                 values = _KERNELS[kernel](geometry.T[gather.T], constants.T[:, :, None]).T
@@ -356,9 +375,9 @@ class _FamilySpec:
                 values = jax.vmap(jax.vmap(_KERNELS[kernel]), in_axes=(0, None))(geometry[:, gather], constants)
             parts.append(values.reshape(local.shape[0], -1))
         d = jnp.concatenate(parts, axis=1) - self.margin
-        if not self.switch_weights:
+        if factor is None:
             return d
-        return jnp.where(self.pairs.switched[None, :], jax.vmap(self.switch)(local)[:, None] * d, d)
+        return jnp.where(self.pairs.switched[None, :], factor[:, None] * d, d)
 
     def value(self, local: jax.Array, p: dict) -> jax.Array:
         d = _pair_values(self.pairs, self.geometry(local, p)) - self.margin
