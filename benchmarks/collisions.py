@@ -5,7 +5,9 @@ the problem with collisions on and off, compile, then time
 
 * ``linearize_ms``: one evaluation of residuals, Jacobians, J^T r and J^T J
   (the bulk of a Gauss-Newton iteration) at the initial guess, mean of 20,
-  and ``linearize_at_solution_ms`` the same at the solution;
+  and ``linearize_at_solution_ms`` the same at the solution; as in the
+  solver, the cost was evaluated at that point first, and the collision
+  families' violated sample times come from it;
 * ``cost_ms``: one cost evaluation (the line search), mean of 20;
 * ``solve_s``, ``iterations``, ``status``: a steady-state solve (after a
   first solve that compiles), and ``per_iteration_ms`` = solve_s / iterations.
