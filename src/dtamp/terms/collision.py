@@ -37,10 +37,13 @@ pair's distance with respect to the few geometry values it reads. That is
 one geometry Jacobian per instance instead of one pass through every pair
 per variable. Only the sample times with a violated pair are differentiated
 (``ACTIVE_FRACTION``; exact, since satisfied rows add nothing to the cubic
-penalty). The values themselves (the line search's cost, the search for
-violated instances) go through a broad phase: capsule-box and box-box pairs
-are bounded first and computed exactly only when the bound is within the
-margin (``batch_value``, ``NEAR_FRACTION``; exact for the same reason).
+penalty); the cost evaluation at the same point finds them. The values
+themselves (the line search's cost, the search for violated instances) go
+through a broad phase: capsule-box and box-box pairs are bounded first and
+computed exactly only when the bound is within the margin, and never for a
+hand whose switch is 0 (``batch_value``, ``NEAR_FRACTION``; exact for the
+same reason). Capsule-capsule and capsule-floor values run on whole
+batches, components first (``_COMPONENT_FIRST``), not through ``vmap``.
 """
 
 from __future__ import annotations
@@ -361,9 +364,10 @@ class _FamilySpec:
         parts, row = [], 0
         for kernel, gather in self.pairs.gathers.items():
             constants = jnp.asarray(self.pairs.constants[kernel])
-            switched = self.pairs.switched[row : row + gather.shape[0]]
+            first_row = row
             row += gather.shape[0] * (2 if kernel == "cf" else 1)
-            if kernel in _BOUNDS:
+            if kernel in _BOUNDS:  # one row per pair
+                switched = self.pairs.switched[first_row:row]
                 ignored = None
                 if factor is not None and switched.any():
                     ignored = jnp.asarray(switched)[None, :] & (factor[:, None] == 0.0)
