@@ -289,8 +289,9 @@ def gauss_newton(
 
     compile_s = problem.compile()
     solve_start = time.perf_counter()
-    cost, grad, hess, violations = problem.linearize(x, tuple(mu))
+    # The cost first: the linearization at the same point reuses its collision values.
     objective = problem.cost(x, tuple(mu))[1]
+    cost, grad, hess, violations = problem.linearize(x, tuple(mu))
 
     damping = settings.initial_damping
     history: list[IterationRecord] = []
