@@ -330,7 +330,8 @@ def test_broad_phase_keeps_every_violated_row_exact(monkeypatch):
             spec = fam.batch_residual.__self__
             geometry = jax.vmap(spec.geometry)(jnp.asarray(x)[idx], params)
             for kernel, gather in spec.pairs.gathers.items():
-                if kernel in collision_terms._BOUNDS:
+                # Families without a hand switch: there every pair near by its bound is computed.
+                if kernel in collision_terms._BOUNDS and not spec.switch_weights:
                     bound = jax.vmap(jax.vmap(collision_terms._BOUNDS[kernel]), in_axes=(0, None))(
                         geometry[:, gather], jnp.asarray(spec.pairs.constants[kernel])
                     )
