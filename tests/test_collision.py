@@ -132,6 +132,42 @@ def test_box_box_distance_is_a_tight_lower_bound():
         assert value == pytest.approx(gap, abs=BOX_SMOOTHING * np.log(15.0))
 
 
+def test_broad_phase_bounds_are_lower_bounds():
+    """The broad phase's batched bounds never exceed the capsule-box distance, nor the
+    sampled gap between two boxes (so a pair they clear is clear)."""
+    capsules, boxes = [], []
+    for _ in range(40):
+        rotation, center, half = _random_box()
+        a, b = rng.normal(scale=0.3, size=3), rng.normal(scale=0.3, size=3)
+        radius = rng.uniform(0.01, 0.08)
+        capsules.append((np.concatenate([a, b, rotation.reshape(-1), center]), [radius, *half]))
+        r2, c2, h2 = _random_box()
+        boxes.append(
+            (
+                np.concatenate([rotation.reshape(-1), center, r2.reshape(-1), c2 + rng.normal(scale=0.4, size=3)]),
+                [*half, *h2],
+            )
+        )
+    for kernel, items in (("cb", capsules), ("bb", boxes)):
+        geometry = np.array([g for g, _ in items])[None]  # [1 instance, P pairs, k]
+        constants = np.array([c for _, c in items])
+        bounds = np.asarray(collision_terms.pair_bounds(kernel, jnp.asarray(geometry), constants))[0]
+        for (g, c), bound in zip(items, bounds, strict=True):
+            if kernel == "cb":
+                exact = float(
+                    capsule_box_distance(g[0:3], g[3:6], c[0], g[6:15].reshape(3, 3), g[15:18], np.array(c[1:4]))
+                )
+                assert bound <= exact + 1e-12
+                continue
+            r1, c1, r2, c2 = g[0:9].reshape(3, 3), g[9:12], g[12:21].reshape(3, 3), g[21:24]
+            s1 = _box_surface_points(r1, c1, np.array(c[0:3]), per_side=20)
+            s2 = _box_surface_points(r2, c2, np.array(c[3:6]), per_side=20)
+            if not (_inside(s1, r2, c2, np.array(c[3:6])).any() or _inside(s2, r1, c1, np.array(c[0:3])).any()):
+                assert bound <= np.min(np.linalg.norm(s1[:, None] - s2[None], axis=-1)) + 1e-9
+    # Near contact they are tight enough to cull: a far pair's bound is positive.
+    assert (bounds > 0).any()
+
+
 def test_half_space_distances_are_exact():
     up = np.array([0.0, 0.0, 1.0])
     rotation, center, half = _random_box()
@@ -332,9 +368,7 @@ def test_broad_phase_keeps_every_violated_row_exact(monkeypatch):
             for kernel, gather in spec.pairs.gathers.items():
                 # Families without a hand switch: there every pair near by its bound is computed.
                 if kernel in collision_terms._BOUNDS and not spec.switch_weights:
-                    bound = jax.vmap(jax.vmap(collision_terms._BOUNDS[kernel]), in_axes=(0, None))(
-                        geometry[:, gather], jnp.asarray(spec.pairs.constants[kernel])
-                    )
+                    bound = collision_terms.pair_bounds(kernel, geometry[:, gather], spec.pairs.constants[kernel])
                     near = int(np.sum(np.asarray(bound) <= spec.margin))
                     # More near pairs than one chunk holds: the loop's other chunks ran.
                     chunks.add(near > np.ceil(fraction * bound.size))

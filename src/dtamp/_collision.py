@@ -84,6 +84,25 @@ def point_segment_distance(p: Vec3, a: Vec3, b: Vec3) -> jax.Array:
     return _norm(p - (a + t * ab))
 
 
+def point_segment_distance_batch(p: Points, a: Points, b: Points) -> jax.Array:
+    """:func:`point_segment_distance` of ``[3, ...]`` points, components first (batches trail)."""
+    ab = b - a
+    t = jnp.clip(_dot(p - a, ab) / (_dot(ab, ab) + 1e-18), 0.0, 1.0)
+    d = p - (a + t * ab)
+    return jnp.sqrt(_dot(d, d) + 1e-18)
+
+
+def point_box_distance_batch(p: Points, rotation: jax.Array, center: Points, half: Points) -> jax.Array:
+    """:func:`point_box_distance` of ``[3, ...]`` points, components first.
+
+    ``rotation`` is ``[9, ...]``, the row-major entries of each box's rotation.
+    """
+    d = p - center
+    q = [jnp.abs(rotation[j] * d[0] + rotation[3 + j] * d[1] + rotation[6 + j] * d[2]) - half[j] for j in range(3)]
+    outside = jnp.sqrt(sum(jnp.maximum(qj, 0.0) ** 2 for qj in q) + 1e-18)
+    return outside + jnp.minimum(jnp.maximum(jnp.maximum(q[0], q[1]), q[2]), 0.0)
+
+
 def point_box_distance(p: Vec3, rotation: Float[Array, "3 3"], center: Vec3, half: Vec3) -> jax.Array:
     """Signed distance from a point to a box (negative inside)."""
     local = rotation.T @ (p - center)

@@ -63,8 +63,8 @@ from dtamp._collision import (
     capsule_box_distance,
     capsule_capsule_distance,
     capsule_halfspace_distance,
-    point_box_distance,
-    point_segment_distance,
+    point_box_distance_batch,
+    point_segment_distance_batch,
 )
 from dtamp._collision_model import collision_model, point_box_distance_np
 from dtamp._robot import RobotModel, random_configurations
@@ -112,28 +112,37 @@ _COMPONENT_FIRST = frozenset({"cc", "cf"})
 # search over 43 candidate points, the box-box separating axes), a few
 # operations each: a box lies within |half| of its centre, a segment within
 # half its length of its midpoint. Capsule pairs are cheap enough exactly:
-# culling them measured slower.
+# culling them measured slower. The bounds run components first (``v`` of
+# shape [k, P, I], constants [c, P, 1]; a 3x3 rotation is 9 row-major
+# components), as ``_COMPONENT_FIRST`` kernels do: under ``vmap`` over
+# [N, 3] points they took 0.25-0.33 ms of chain_5's cost evaluation.
 def _cb_bound(v, c):
-    a, b, rotation, center, half = v[0:3], v[3:6], v[6:15].reshape(3, 3), v[15:18], c[1:4]
-    sphere = point_segment_distance(center, a, b) - _length(half)
-    midpoint = point_box_distance(0.5 * (a + b), rotation, center, half) - 0.5 * _length(b - a)
+    a, b, rotation, center, half = v[0:3], v[3:6], v[6:15], v[15:18], c[1:4]
+    sphere = point_segment_distance_batch(center, a, b) - _length(half)
+    midpoint = point_box_distance_batch(0.5 * (a + b), rotation, center, half) - 0.5 * _length(b - a)
     return jnp.maximum(sphere, midpoint) - c[0]
 
 
 def _bb_bound(v, c):
-    rotation1, center1, half1 = v[0:9].reshape(3, 3), v[9:12], c[0:3]
-    rotation2, center2, half2 = v[12:21].reshape(3, 3), v[21:24], c[3:6]
+    rotation1, center1, half1 = v[0:9], v[9:12], c[0:3]
+    rotation2, center2, half2 = v[12:21], v[21:24], c[3:6]
     return jnp.maximum(
-        point_box_distance(center1, rotation2, center2, half2) - _length(half1),
-        point_box_distance(center2, rotation1, center1, half1) - _length(half2),
+        point_box_distance_batch(center1, rotation2, center2, half2) - _length(half1),
+        point_box_distance_batch(center2, rotation1, center1, half1) - _length(half2),
     )
 
 
 def _length(v):
-    return jnp.sqrt(jnp.sum(v * v))
+    return jnp.sqrt(v[0] * v[0] + v[1] * v[1] + v[2] * v[2])
 
 
 _BOUNDS: dict[str, Callable] = {"cb": _cb_bound, "bb": _bb_bound}
+
+
+def pair_bounds(kernel: str, geometry: jax.Array, constants: jax.Array) -> jax.Array:
+    """[I, P] lower bounds of one kernel's distances from gathered geometry [I, P, k] and constants [P, c]."""
+    return _BOUNDS[kernel](jnp.transpose(geometry, (2, 1, 0)), jnp.asarray(constants).T[:, :, None]).T
+
 
 #: The broad phase computes exact distances for this fraction of a family's
 #: pairs x samples at a time (more chunks when more are near; exact either
@@ -158,12 +167,12 @@ def _culled_distances(
     and are never computed.
     """
     instances, count = geometry.shape[:2]
-    fn, bound = _KERNELS[kernel], _BOUNDS[kernel]
+    fn = _KERNELS[kernel]
     total = instances * count
     capacity = int(np.ceil(NEAR_FRACTION * total))
     if capacity >= total:
         return jax.vmap(jax.vmap(fn), in_axes=(0, None))(geometry, constants).reshape(instances, count)
-    lower = jax.vmap(jax.vmap(bound), in_axes=(0, None))(geometry, constants).reshape(-1)
+    lower = pair_bounds(kernel, geometry, constants).reshape(-1)
     # 1e-6: the exact distances carry a 1e-9 regularization of their norms.
     near = ~(lower > threshold + 1e-6)
     if ignored is not None:
