@@ -24,7 +24,7 @@ from dtamp._collision import (
 from dtamp._collision_model import collision_model, fit_capsule
 from dtamp._robot import get_builtin_model
 from dtamp._rotations import rpy_to_matrix_np
-from dtamp._transcription import initial_guess
+from dtamp._transcription import Problem, initial_guess
 from dtamp.check import check_collisions, check_result
 from dtamp.terms import collision as collision_terms
 
@@ -336,6 +336,35 @@ def test_active_set_linearization_equals_the_full_one(monkeypatch):
             np.testing.assert_allclose(hess_a, hess_f, rtol=1e-10, atol=1e-10 * np.abs(hess_f).max())
             assert viol_a == pytest.approx(viol_f)
     assert branches == {True, False}
+
+
+def test_shared_robot_geometry_gives_the_same_cost():
+    """The cost reads each robot's world geometry from one table per model
+    (``SharedTable``); a wrong row would give another robot's or another
+    time's geometry. Checked against the same families computing it themselves,
+    on chain_3 (neighbours' families merged across robots) and wall.yaml
+    (two models)."""
+    for name in ("chain_3", "wall"):
+        problem = dtamp.build_problem(dtamp.load_scene(REPO / "scenes" / "paper" / f"{name}.yaml"))
+        assert any(f.shared for f in problem.families)
+        rng = np.random.default_rng(8)
+        x = initial_guess(problem) + rng.normal(0.0, 0.2, problem.size)
+        for fam in problem.families:
+            if not fam.shared:
+                continue
+            local = jnp.asarray(x)[fam.indices]
+            values = tuple(
+                jax.vmap(table.function)(jnp.asarray(x)[table.indices], table.params)[rows]
+                for table, rows in fam.shared
+            )
+            with_tables = np.asarray(fam.batch_residual(local, fam.params, values))
+            alone = np.asarray(fam.batch_residual(local, fam.params))
+            np.testing.assert_allclose(with_tables, alone, rtol=1e-12, atol=1e-12, err_msg=fam.name)
+        unshared = Problem(
+            problem.scene, [dataclasses.replace(f, shared=()) for f in problem.families], problem.context
+        )
+        for penalty in ((1e3, 1e6), (1.0, 1.0)):
+            assert problem.cost(x, penalty)[0] == pytest.approx(unshared.cost(x, penalty)[0], rel=1e-12)
 
 
 def test_broad_phase_keeps_every_violated_row_exact(monkeypatch):

@@ -36,6 +36,7 @@ __all__ = [
     "Problem",
     "ResidualFamily",
     "RobotGroup",
+    "SharedTable",
     "TranscriptionContext",
     "build_problem",
     "register_term",
@@ -50,6 +51,28 @@ CONSTRAINT_POINTS = np.array([0.0, 0.5, 1.0])
 #: acceleration of a cubic exactly.
 QUADRATURE_POINTS = 0.5 + 0.5 * np.array([-np.sqrt(0.6), 0.0, np.sqrt(0.6)])
 QUADRATURE_WEIGHTS = np.array([5.0, 8.0, 5.0]) / 18.0
+
+
+@dataclasses.dataclass(frozen=True, eq=False)
+class SharedTable:
+    """Values that several families read, computed once per cost evaluation.
+
+    Collision families of one robot all need its world geometry at the same
+    sample times (self, environment, other robots, objects). A family lists
+    the tables it reads in ``ResidualFamily.shared`` and gets the gathered
+    rows in its ``batch_residual``.
+
+    Attributes:
+        key: Identity: tables with the same key are the same table.
+        function: ``function(local, params) -> [D]`` for one row.
+        indices: [S, L] variables gathered for each row.
+        params: Pytree of arrays with leading dimension S.
+    """
+
+    key: str
+    function: Callable[[jax.Array, Any], jax.Array]
+    indices: np.ndarray
+    params: Any
 
 
 @dataclasses.dataclass(frozen=True, eq=False)
@@ -101,7 +124,11 @@ class ResidualFamily:
     #: inequality family it must equal the residual on every violated row
     #: and may return any value >= 0 on a satisfied one, so that a family can
     #: skip rows it can bound away from contact (collision broad phase).
-    batch_residual: Callable[[jax.Array, Any], jax.Array] | None = None
+    batch_residual: Callable[..., jax.Array] | None = None
+    #: Tables the ``batch_residual`` reads, each with the row of every
+    #: instance ([I] ints): it is then called as ``batch_residual(locals,
+    #: params, values)`` with ``values`` the tuple of gathered [I, D] rows.
+    shared: tuple[tuple[SharedTable, np.ndarray], ...] = ()
 
     @property
     def instances(self) -> int:
@@ -259,7 +286,7 @@ class Problem:
         self._linearize: Callable[..., Any] = jax.jit(
             functools.partial(_linearize_impl, self._spec, size=self.size, nnz=self.hessian_nnz)
         )
-        self._cost: Callable[..., Any] = jax.jit(functools.partial(_cost_impl, self._spec))
+        self._cost: Callable[..., Any] = jax.jit(functools.partial(_cost_impl, self._spec, self._tables))
         self._compiled = False
         # The point of the last cost evaluation and the violated instances
         # of the active-set families there (device arrays): the linearization
@@ -337,6 +364,26 @@ class Problem:
             for f, run in zip(self.families, self._runs, strict=True)
         )
         self.rows = int(sum(f.instances * self._rows_per_instance[id(f)] for f in self.families))
+        tables: dict[str, SharedTable] = {}
+        for f in self.families:
+            for table, _ in f.shared:
+                tables.setdefault(table.key, table)
+        order = list(tables)
+        # Static: each table's function, and per family the tables it reads.
+        self._tables = (
+            tuple(tables[k].function for k in order),
+            tuple(tuple(order.index(t.key) for t, _ in f.shared) for f in self.families),
+        )
+        self._shared = jax.device_put(
+            (
+                tuple(
+                    (tables[k].indices.astype(np.int32), jax.tree_util.tree_map(np.asarray, tables[k].params))
+                    for k in order
+                ),
+                tuple(tuple(rows.astype(np.int32) for _, rows in f.shared) for f in self.families),
+            )
+        )
+        self._table_shapes = [(k, tables[k].indices.shape) for k in order]
 
     def _jacobian_mode(self, fam: ResidualFamily) -> str:
         if fam.jacobian != "auto":
@@ -372,7 +419,7 @@ class Problem:
             self._kernel_key(),
             {
                 "linearize": (self._linearize, (x, penalty, self._data, self._scatter, violated)),
-                "cost": (self._cost, (x, penalty, self._data)),
+                "cost": (self._cost, (x, penalty, self._data, self._shared)),
             },
         )
         if loaded is not None:
@@ -400,6 +447,7 @@ class Problem:
             len(self.scene.robots),
             self.size,
             self.hessian_nnz,
+            self._table_shapes,
         ]
         for fam, (idx, params, _) in zip(self.families, self._data, strict=True):
             leaves = [(tuple(a.shape), str(a.dtype)) for a in jax.tree_util.tree_leaves(params)]
@@ -410,6 +458,7 @@ class Problem:
                     fam.key,
                     fam.active_fraction,
                     fam.batch_residual is not None,
+                    tuple((t.key, rows.shape) for t, rows in fam.shared),
                     tuple(idx.shape),
                     str(jax.tree_util.tree_structure(params)),
                     leaves,
@@ -431,7 +480,7 @@ class Problem:
     def cost(self, x: np.ndarray, penalty: tuple[float, float]) -> tuple[float, float]:
         """(total cost, objective part) at x."""
         x = np.asarray(x, dtype=np.float64)
-        total, objective, violated = self._cost(x, np.asarray(penalty, dtype=np.float64), self._data)
+        total, objective, violated = self._cost(x, np.asarray(penalty, dtype=np.float64), self._data, self._shared)
         self._last_cost = (x.copy(), violated)
         return float(total), float(objective)
 
@@ -577,13 +626,21 @@ def _linearize_impl(spec, x, penalty, data, scatter, violated, size, nnz):
     return cost, grad, hess, tuple(raw)
 
 
-def _cost_impl(spec, x, penalty, data):
+def _cost_impl(spec, tables, x, penalty, data, shared):
     """Total cost, its objective part and, per active-set family, its violated instances."""
+    functions, reads = tables
+    table_data, family_rows = shared
+    values = [jax.vmap(fn)(x[idx], params) for fn, (idx, params) in zip(functions, table_data, strict=True)]
     total = jnp.zeros(())
     objective = jnp.zeros(())
     violated = []
-    for (_, kind, _, capacity, _, batch), (idx, params, weight) in zip(spec, data, strict=True):
-        value = batch(x[idx], params)
+    for (_, kind, _, capacity, _, batch), (idx, params, weight), read, rows in zip(
+        spec, data, reads, family_rows, strict=True
+    ):
+        if read:
+            value = batch(x[idx], params, tuple(values[t][r] for t, r in zip(read, rows, strict=True)))
+        else:
+            value = batch(x[idx], params)
         if capacity:
             # A non-finite row counts as violated, so that it reaches the cost.
             violated.append(jnp.any(~(value >= 0.0), axis=1))

@@ -49,6 +49,7 @@ batches, components first (``_COMPONENT_FIRST``), not through ``vmap``.
 from __future__ import annotations
 
 import dataclasses
+import functools
 from collections.abc import Callable
 from typing import Any
 
@@ -69,7 +70,7 @@ from dtamp._collision import (
 from dtamp._collision_model import collision_model, point_box_distance_np
 from dtamp._robot import RobotModel, random_configurations
 from dtamp._rotations import rotvec_to_matrix
-from dtamp._transcription import ResidualFamily, TranscriptionContext, register_term
+from dtamp._transcription import ResidualFamily, SharedTable, TranscriptionContext, register_term
 from dtamp.terms._common import with_value
 
 Prim = tuple[str, int]
@@ -330,31 +331,31 @@ class _FamilySpec:
 
     def source_geometry(self, source: _Source, value: jax.Array | None, p: dict) -> jax.Array:
         """Flat world geometry of a source for its configuration ``value``."""
-        b = self.builder
         if source.kind == "robot":
-            robot = b.scene.robots[source.index]
-            cm = b.models[source.index]
             assert value is not None
-            frames = robot.model.body_frames(value, p[source.param])
-            rot = jnp.stack([r for r, _ in frames])
-            pos = jnp.stack([t for _, t in frames])
-            cb, bb = cm.capsule_body, cm.box_body
-            a = jnp.einsum("kij,kj->ki", rot[cb], cm.capsule_a) + pos[cb]
-            e = jnp.einsum("kij,kj->ki", rot[cb], cm.capsule_b) + pos[cb]
-            box_rot = rot[bb] @ cm.box_rotation
-            box_pos = jnp.einsum("kij,kj->ki", rot[bb], cm.box_center) + pos[bb]
-            return jnp.concatenate([a.reshape(-1), e.reshape(-1), box_rot.reshape(-1), box_pos.reshape(-1)])
+            return self.builder.robot_geometry(source.index, value, p[source.param])
         if source.kind == "object":
             assert value is not None
             return jnp.concatenate([rotvec_to_matrix(value[3:]).reshape(-1), value[:3]])
         return jnp.concatenate([p["obstacle_R"].reshape(-1), p["obstacle_p"].reshape(-1)])
 
     def geometry(self, local: jax.Array, p: dict) -> jax.Array:
-        parts = []
+        return jnp.concatenate([self._one_geometry(source, local, p) for source in self.sources])
+
+    def _one_geometry(self, source: _Source, local: jax.Array, p: dict) -> jax.Array:
+        value = self.source_value(source, local, p)[0] if source.local[1] > source.local[0] else None
+        return self.source_geometry(source, value, p)
+
+    def _batch_geometry(self, local: jax.Array, p: dict, shared: tuple | None) -> jax.Array:
+        """[I, G] geometry of every instance; the robots' from their shared tables when given."""
+        parts, robots = [], 0
         for source in self.sources:
-            value = self.source_value(source, local, p)[0] if source.local[1] > source.local[0] else None
-            parts.append(self.source_geometry(source, value, p))
-        return jnp.concatenate(parts)
+            if source.kind == "robot" and shared is not None:
+                parts.append(shared[robots])
+                robots += 1
+            else:
+                parts.append(jax.vmap(functools.partial(self._one_geometry, source))(local, p))
+        return jnp.concatenate(parts, axis=1)
 
     def switch(self, local: jax.Array) -> jax.Array:
         """1 - omega: 1 when the robot touches the object on none of the segments, 0 when on any."""
@@ -363,9 +364,14 @@ class _FamilySpec:
         w = local[local.shape[0] - self.switch_weights :]
         return jnp.prod(hand_switch(w))
 
-    def batch_value(self, local: jax.Array, p: dict) -> jax.Array:
-        """``value`` of every instance ([I, L] locals), with the broad phase."""
-        geometry = jax.vmap(self.geometry)(local, p)
+    def batch_value(self, local: jax.Array, p: dict, shared: tuple | None = None) -> jax.Array:
+        """``value`` of every instance ([I, L] locals), with the broad phase.
+
+        ``shared``: the robot sources' world geometry per instance, from the
+        problem's shared tables (:meth:`_Builder.robot_table`); computed here
+        when None.
+        """
+        geometry = self._batch_geometry(local, p, shared)
         # 1 - omega per instance. Where it is 0 (the hand holds the object, or
         # is about to) a switched row is 0 whatever the distance: those
         # pairs, the nearest ones, are left out of the broad phase's exact work.
@@ -485,6 +491,10 @@ def merge_families(families: list[ResidualFamily]) -> list[ResidualFamily]:
                 params=jax.tree_util.tree_map(lambda *a: np.concatenate(a), *[f.params for f in group]),
                 subjects=tuple(s for f in group for s in f.subjects),
                 times=np.concatenate([f.times for f in group if f.times is not None]),
+                shared=tuple(
+                    (table, np.concatenate([f.shared[n][1] for f in group]))
+                    for n, (table, _) in enumerate(first.shared)
+                ),
             )
         )
     return out
@@ -501,6 +511,60 @@ class _Builder:
         self.object_margin = self.scene.collision.object_margin
         floors = [s for s in self.scene.surfaces if not s.bounded]
         self.floor = float(floors[0].height) if floors else None
+        self._tables: dict[tuple, SharedTable] = {}
+
+    # -- robot geometry, shared by the families --------------------------
+    def robot_geometry(self, i: int, value: jax.Array, mount: jax.Array) -> jax.Array:
+        """Flat world geometry (capsule ends, box poses) of robot ``i`` at joints ``value``."""
+        cm = self.models[i]
+        frames = self.scene.robots[i].model.body_frames(value, mount)
+        rot = jnp.stack([r for r, _ in frames])
+        pos = jnp.stack([t for _, t in frames])
+        cb, bb = cm.capsule_body, cm.box_body
+        a = jnp.einsum("kij,kj->ki", rot[cb], cm.capsule_a) + pos[cb]
+        e = jnp.einsum("kij,kj->ki", rot[cb], cm.capsule_b) + pos[cb]
+        box_rot = rot[bb] @ cm.box_rotation
+        box_pos = jnp.einsum("kij,kj->ki", rot[bb], cm.box_center) + pos[bb]
+        return jnp.concatenate([a.reshape(-1), e.reshape(-1), box_rot.reshape(-1), box_pos.reshape(-1)])
+
+    def _table_robots(self, i: int) -> list[int]:
+        key = _model_key(self.scene.robots[i].model)
+        return [k for k, r in enumerate(self.scene.robots) if _model_key(r.model) == key]
+
+    def table_row(self, i: int, segment: int, sample: int) -> int:
+        """Row of robot ``i`` at a segment's sample in its model's table."""
+        per_robot = self.scene.segments * len(self.samples)
+        return self._table_robots(i).index(i) * per_robot + segment * len(self.samples) + sample
+
+    def robot_table(self, i: int) -> SharedTable:
+        """World geometry of every robot with robot ``i``'s model at every sample time.
+
+        One table per model, so that families merged across robots of one
+        model (neighbours in a chain) read one table.
+        """
+        key = _model_key(self.scene.robots[i].model)
+        if key not in self._tables:
+            robots = self._table_robots(i)
+            first, dof, layout = robots[0], self.scene.robots[i].model.dof, self.ctx.layout
+            indices, s_values, mounts = [], [], []
+            for r in robots:
+                for k in range(self.scene.segments):
+                    for s in self.samples:
+                        indices.append(layout.robot_segment(r, k))
+                        s_values.append(s)
+                        mounts.append(self.scene.robots[r].mount.matrix())
+
+            def function(local: jax.Array, p: dict) -> jax.Array:
+                weights = _hermite.node_weights(p["s"], self.h, xp=jnp)[0]
+                return self.robot_geometry(first, weights @ local.reshape(4, dof), p["mount"])
+
+            self._tables[key] = SharedTable(
+                key=repr(("robot_geometry", key, tuple(self.samples))),
+                function=function,
+                indices=np.array(indices),
+                params={"s": np.array(s_values), "mount": np.array(mounts)},
+            )
+        return self._tables[key]
 
     # -- sources ---------------------------------------------------------
     def _robot_source(self, i: int, local_offset: int, offset: int, param: str = "mount") -> _Source:
@@ -571,12 +635,16 @@ class _Builder:
             return []
         spec = _FamilySpec(self, sources, pairs.build(), margin, switch_weights)
         indices, s_values, times = [], [], []
+        robots = [source.index for source in sources if source.kind == "robot"]
+        rows: list[list[int]] = [[] for _ in robots]
         for k in range(self.scene.segments) if segments is None else segments:
             local = np.concatenate(parts_of_segment(k))
-            for s in self.samples:
+            for n, s in enumerate(self.samples):
                 indices.append(local)
                 s_values.append(s)
                 times.append(self.ctx.segment_times(k, s))
+                for r, i in enumerate(robots):
+                    rows[r].append(self.table_row(i, k, n))
         count = len(indices)
         all_params: dict[str, Any] = {"s": np.array(s_values)}
         all_params.update({k: np.broadcast_to(v, (count, *np.shape(v))).copy() for k, v in params.items()})
@@ -597,6 +665,9 @@ class _Builder:
                 # Object-object and object-environment rows are cheap, and a
                 # resting object touches its surface: no active set for them.
                 active_fraction=ACTIVE_FRACTION if active_set else None,
+                shared=tuple((self.robot_table(i), np.array(r)) for i, r in zip(robots, rows, strict=True))
+                if active_set
+                else (),
             )
         ]
 
