@@ -42,8 +42,11 @@ themselves (the line search's cost, the search for violated instances) go
 through a broad phase: capsule-box and box-box pairs are bounded first and
 computed exactly only when the bound is within the margin, and never for a
 hand whose switch is 0 (``batch_value``, ``NEAR_FRACTION``; exact for the
-same reason). Capsule-capsule and capsule-floor values run on whole
-batches, components first (``_COMPONENT_FIRST``), not through ``vmap``.
+same reason). Capsule-capsule and capsule-floor values and the bounds run
+on whole batches, components first (``_COMPONENT_FIRST``, ``pair_bounds``),
+not through ``vmap``, and each robot's world geometry comes from one table
+per robot model (:meth:`_Builder.robot_table`), computed once per cost
+evaluation for all the families that read it.
 """
 
 from __future__ import annotations
