@@ -406,37 +406,27 @@ class _FamilySpec:
         return jnp.where(self.pairs.switched, self.switch(local) * d, d)
 
     def linearize(self, local: jax.Array, p: dict) -> tuple[jax.Array, jax.Array]:
-        # The pairs are chained with the geometry Jacobian over each source's
-        # configuration at the sample (joints or pose), and the result is
-        # spread over the source's four node rows by the Hermite weights
-        # afterwards. Chaining over the node rows directly gathers four
-        # times wider blocks: wall.yaml's robot pairs took 19 ms for 99
-        # instances that way, against 2 ms.
-        geometry, blocks, spread = [], [], []
-        columns = sum((s.local[1] - s.local[0]) // 4 for s in self.sources)
-        start = 0
+        width = local.shape[0]
+        geometry, blocks = [], []
         for source in self.sources:
             lo, hi = source.local
-            block = jnp.zeros((source.size, columns))
             if hi > lo:
+                # Geometry Jacobian over the configuration (n or 6 tangents),
+                # then chained through the linear Hermite weights.
                 value, weights = self.source_value(source, local, p)
 
                 def fn(v, source=source):
                     return self.source_geometry(source, v, p)
 
-                dim = (hi - lo) // 4
-                geom = fn(value)
-                block = block.at[:, start : start + dim].set(jax.jacfwd(fn)(value))
-                spread.append((start, dim, lo, weights))
-                start += dim
+                geom, jac = fn(value), jax.jacfwd(fn)(value)
+                local_jac = _hermite.chain_rows(weights, jac)
+                block = jnp.zeros((source.size, width)).at[:, lo:hi].set(local_jac)
             else:
                 geom = self.source_geometry(source, None, p)
+                block = jnp.zeros((source.size, width))
             geometry.append(geom)
             blocks.append(block)
-        d, config_jac = _pair_linearization(self.pairs, jnp.concatenate(geometry), jnp.concatenate(blocks, axis=0))
-        jac = jnp.zeros((d.shape[0], local.shape[0]))
-        for first, dim, lo, weights in spread:
-            jac = jac.at[:, lo : lo + 4 * dim].set(_hermite.chain_rows(weights, config_jac[:, first : first + dim]))
+        d, jac = _pair_linearization(self.pairs, jnp.concatenate(geometry), jnp.concatenate(blocks, axis=0))
         d = d - self.margin
         if not self.switch_weights:
             return d, jac
