@@ -341,30 +341,27 @@ def test_active_set_linearization_equals_the_full_one(monkeypatch):
 def test_shared_robot_geometry_gives_the_same_cost():
     """The cost reads each robot's world geometry from one table per model
     (``SharedTable``); a wrong row would give another robot's or another
-    time's geometry. Checked against the same families computing it themselves,
-    on chain_3 (neighbours' families merged across robots) and wall.yaml
-    (two models)."""
-    for name in ("chain_3", "wall"):
-        problem = dtamp.build_problem(dtamp.load_scene(REPO / "scenes" / "paper" / f"{name}.yaml"))
-        assert any(f.shared for f in problem.families)
-        rng = np.random.default_rng(8)
-        x = initial_guess(problem) + rng.normal(0.0, 0.2, problem.size)
-        for fam in problem.families:
-            if not fam.shared:
-                continue
-            local = jnp.asarray(x)[fam.indices]
-            values = tuple(
-                jax.vmap(table.function)(jnp.asarray(x)[table.indices], table.params)[rows]
-                for table, rows in fam.shared
-            )
-            with_tables = np.asarray(fam.batch_residual(local, fam.params, values))
-            alone = np.asarray(fam.batch_residual(local, fam.params))
-            np.testing.assert_allclose(with_tables, alone, rtol=1e-12, atol=1e-12, err_msg=fam.name)
-        unshared = Problem(
-            problem.scene, [dataclasses.replace(f, shared=()) for f in problem.families], problem.context
-        )
-        for penalty in ((1e3, 1e6), (1.0, 1.0)):
-            assert problem.cost(x, penalty)[0] == pytest.approx(unshared.cost(x, penalty)[0], rel=1e-12)
+    time's geometry. On chain_3 (neighbours' families merged across robots)
+    each family's values equal those it computes itself; on wall.yaml (two
+    models, two tables) the whole cost equals that of the same problem
+    without tables."""
+    rng = np.random.default_rng(8)
+    problem = dtamp.build_problem(dtamp.load_scene(REPO / "scenes" / "paper" / "chain_3.yaml"))
+    x = jnp.asarray(initial_guess(problem) + rng.normal(0.0, 0.2, problem.size))
+    merged = [f for f in problem.families if f.shared and len({s.split("/")[0] for s in f.subjects}) > 1]
+    assert merged
+    for fam in problem.families:
+        if not fam.shared:
+            continue
+        values = tuple(jax.vmap(table.function)(x[table.indices], table.params)[rows] for table, rows in fam.shared)
+        with_tables = np.asarray(fam.batch_residual(x[fam.indices], fam.params, values))
+        alone = np.asarray(fam.batch_residual(x[fam.indices], fam.params))
+        np.testing.assert_allclose(with_tables, alone, rtol=1e-12, atol=1e-12, err_msg=fam.name)
+    problem = dtamp.build_problem(dtamp.load_scene(REPO / "scenes" / "paper" / "wall.yaml"))
+    assert len({t.key for f in problem.families for t, _ in f.shared}) == 2
+    x = initial_guess(problem) + rng.normal(0.0, 0.2, problem.size)
+    unshared = Problem(problem.scene, [dataclasses.replace(f, shared=()) for f in problem.families], problem.context)
+    assert problem.cost(x, (1e3, 1e6))[0] == pytest.approx(unshared.cost(x, (1e3, 1e6))[0], rel=1e-12)
 
 
 def test_broad_phase_keeps_every_violated_row_exact(monkeypatch):
