@@ -98,7 +98,8 @@ def point_box_distance_batch(p: Points, rotation: jax.Array, center: Points, hal
     ``rotation`` is ``[9, ...]``, the row-major entries of each box's rotation.
     """
     d = p - center
-    q = [jnp.abs(rotation[j] * d[0] + rotation[3 + j] * d[1] + rotation[6 + j] * d[2]) - half[j] for j in range(3)]
+    # Column j of the rotation (entries j, 3 + j, 6 + j) dotted with d: (R^T d)_j.
+    q = [jnp.abs(_dot(rotation[j::3], d)) - half[j] for j in range(3)]
     outside = jnp.sqrt(sum(jnp.maximum(qj, 0.0) ** 2 for qj in q) + 1e-18)
     return outside + jnp.minimum(jnp.maximum(jnp.maximum(q[0], q[1]), q[2]), 0.0)
 

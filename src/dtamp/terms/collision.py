@@ -62,6 +62,7 @@ import numpy as np
 
 from dtamp import _hermite
 from dtamp._collision import (
+    _dot,
     box_box_distance,
     box_halfspace_distance,
     capsule_box_distance,
@@ -137,7 +138,7 @@ def _bb_bound(v, c):
 
 
 def _length(v):
-    return jnp.sqrt(v[0] * v[0] + v[1] * v[1] + v[2] * v[2])
+    return jnp.sqrt(_dot(v, v))
 
 
 _BOUNDS: dict[str, Callable] = {"cb": _cb_bound, "bb": _bb_bound}
@@ -505,6 +506,8 @@ class _Builder:
         floors = [s for s in self.scene.surfaces if not s.bounded]
         self.floor = float(floors[0].height) if floors else None
         self._tables: dict[tuple, SharedTable] = {}
+        # Each robot's model key, computed once: table rows are looked up per instance.
+        self._model_keys = [_model_key(r.model) for r in self.scene.robots]
 
     # -- robot geometry, shared by the families --------------------------
     def robot_geometry(self, i: int, value: jax.Array, mount: jax.Array) -> jax.Array:
@@ -521,13 +524,13 @@ class _Builder:
         return jnp.concatenate([a.reshape(-1), e.reshape(-1), box_rot.reshape(-1), box_pos.reshape(-1)])
 
     def _table_robots(self, i: int) -> list[int]:
-        key = _model_key(self.scene.robots[i].model)
-        return [k for k, r in enumerate(self.scene.robots) if _model_key(r.model) == key]
+        return [k for k, key in enumerate(self._model_keys) if key == self._model_keys[i]]
 
     def table_row(self, i: int, segment: int, sample: int) -> int:
         """Row of robot ``i`` at a segment's sample in its model's table."""
         per_robot = self.scene.segments * len(self.samples)
-        return self._table_robots(i).index(i) * per_robot + segment * len(self.samples) + sample
+        position = self._model_keys[:i].count(self._model_keys[i])
+        return position * per_robot + segment * len(self.samples) + sample
 
     def robot_table(self, i: int) -> SharedTable:
         """World geometry of every robot with robot ``i``'s model at every sample time.
@@ -535,7 +538,7 @@ class _Builder:
         One table per model, so that families merged across robots of one
         model (neighbours in a chain) read one table.
         """
-        key = _model_key(self.scene.robots[i].model)
+        key = self._model_keys[i]
         if key not in self._tables:
             robots = self._table_robots(i)
             first, dof, layout = robots[0], self.scene.robots[i].model.dof, self.ctx.layout
