@@ -1,9 +1,15 @@
-"""Robustness of the chain scenes to small changes: horizon T and the block's lane.
+"""Robustness of the paper scenes to small changes.
 
-Run by hand: ``python benchmarks/robustness.py``. For chain_2..chain_5 it
-solves the scene with T in {7, 8, 10, 11} s and with start and goal moved
-5 cm either way across the lane, and reports whether each solve converged
-with the k - 1 neighbour handovers.
+Run by hand: ``python benchmarks/robustness.py [chains] [va]`` (both by
+default).
+
+* chains: chain_2..chain_5 with T in {7, 8, 10, 11} s and with start and
+  goal moved 5 cm either way across the lane; a variant is solved when it
+  converges with the k - 1 neighbour handovers.
+* va: the V-A scenes (wall.yaml, no_wall.yaml) with ``solver.initial_damping``
+  changed by +-0.1% and +-1% and the block's start moved 1 cm along x or y;
+  a variant is solved when it converges with the paper's plan (wall: the UR5
+  picks and hands over to the Kinova; no wall: the Kinova alone).
 """
 
 import dataclasses
@@ -32,7 +38,31 @@ def variants(scene):
         yield f"y{dy:+.2f}", scene.replace(objects=(moved,))
 
 
-def main() -> None:
+def va_variants(scene):
+    for factor in (0.99, 0.999, 1.001, 1.01):
+        solver = dataclasses.replace(scene.solver, initial_damping=scene.solver.initial_damping * factor)
+        yield f"damping x{factor:g}", scene.replace(solver=solver)
+    block = scene.objects[0]
+    for axis, delta in ((0, -0.01), (0, 0.01), (1, -0.01), (1, 0.01)):
+        offset = [0.0, 0.0, 0.0]
+        offset[axis] = delta
+        moved = dataclasses.replace(block, start=Pose(block.start.position + offset, block.start.rotation))
+        yield f"start {'xy'[axis]}{delta:+.2f}", scene.replace(objects=(moved,))
+
+
+def _paper_plan(result, with_wall: bool) -> bool:
+    """The V-A plan of the paper: who picks first, and the handover."""
+    events = result.events
+    picks = [e for e in events if e.type == "pick"]
+    if not picks or events[-1].type != "place" or events[-1].robot != "kinova":
+        return False
+    pairs = [(e.source, e.target) for e in result.handovers]
+    if with_wall:
+        return picks[0].robot == "ur5" and pairs == [("ur5", "kinova")]
+    return {e.robot for e in events} == {"kinova"} and not pairs
+
+
+def chains() -> tuple[int, int]:
     solved = total = 0
     for arms in (2, 3, 4, 5):
         base = dtamp.load_scene(ROOT / "scenes" / "paper" / f"chain_{arms}.yaml")
@@ -47,8 +77,38 @@ def main() -> None:
                 f"it {result.report.iterations:4d} solve {result.report.solve_s:.2f} s handovers {handovers}",
                 flush=True,
             )
-    print(f"{solved} of {total} variants solved", file=sys.stderr)
+    return solved, total
+
+
+def va() -> tuple[int, int]:
+    solved = total = 0
+    for name in ("wall", "no_wall"):
+        base = dtamp.load_scene(ROOT / "scenes" / "paper" / f"{name}.yaml")
+        for label, scene in va_variants(base):
+            result = dtamp.solve(scene)
+            ok = result.converged and _paper_plan(result, name == "wall")
+            solved += ok
+            total += 1
+            plan = ", ".join(
+                f"handover {e.source}->{e.target}" if e.type == "handover" else f"{e.type} {e.robot}"
+                for e in result.events
+            )
+            print(
+                f"{name:7s} {label:13s} {'OK ' if ok else 'BAD'} {result.report.status:26s} "
+                f"it {result.report.iterations:4d} solve {result.report.solve_s:.2f} s  {plan}",
+                flush=True,
+            )
+    return solved, total
+
+
+def main(argv: list[str]) -> None:
+    parts = {"chains": chains, "va": va}
+    for part in argv or list(parts):
+        if part not in parts:
+            sys.exit(f"unknown part {part!r}: choose from {', '.join(parts)}")
+        solved, total = parts[part]()
+        print(f"{part}: {solved} of {total} variants solved", file=sys.stderr)
 
 
 if __name__ == "__main__":
-    main()
+    main(sys.argv[1:])
