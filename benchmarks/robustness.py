@@ -25,7 +25,7 @@ from dtamp._scene import Pose  # noqa: E402
 ROOT = Path(__file__).resolve().parents[1]
 
 
-def variants(scene):
+def chain_variants(scene):
     for horizon in (7.0, 8.0, 10.0, 11.0):
         yield f"T={horizon:g}", scene.replace(horizon=horizon)
     block = scene.objects[0]
@@ -66,7 +66,7 @@ def chains() -> tuple[int, int]:
     solved = total = 0
     for arms in (2, 3, 4, 5):
         base = dtamp.load_scene(ROOT / "scenes" / "paper" / f"chain_{arms}.yaml")
-        for name, scene in variants(base):
+        for name, scene in chain_variants(base):
             result = dtamp.solve(scene)
             handovers = len(result.handovers)
             ok = result.converged and handovers == arms - 1
