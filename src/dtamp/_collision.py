@@ -77,15 +77,8 @@ def _dot(u: jax.Array, v: jax.Array) -> jax.Array:
     return u[0] * v[0] + u[1] * v[1] + u[2] * v[2]
 
 
-def point_segment_distance(p: Vec3, a: Vec3, b: Vec3) -> jax.Array:
-    """Distance from point ``p`` to the segment ``a``-``b``."""
-    ab = b - a
-    t = jnp.clip(jnp.dot(p - a, ab) / (jnp.dot(ab, ab) + 1e-18), 0.0, 1.0)
-    return _norm(p - (a + t * ab))
-
-
-def point_segment_distance_batch(p: Points, a: Points, b: Points) -> jax.Array:
-    """:func:`point_segment_distance` of ``[3, ...]`` points, components first (batches trail)."""
+def point_segment_distance(p: Points, a: Points, b: Points) -> jax.Array:
+    """Distance from point ``p`` to the segment ``a``-``b``; ``[3, ...]`` points, components first (batches trail)."""
     ab = b - a
     t = jnp.clip(_dot(p - a, ab) / (_dot(ab, ab) + 1e-18), 0.0, 1.0)
     d = p - (a + t * ab)
@@ -94,6 +87,9 @@ def point_segment_distance_batch(p: Points, a: Points, b: Points) -> jax.Array:
 
 def point_box_distance_batch(p: Points, rotation: jax.Array, center: Points, half: Points) -> jax.Array:
     """:func:`point_box_distance` of ``[3, ...]`` points, components first.
+
+    Kept apart from it: the capsule-box kernel differentiates the 3x3 form,
+    and this one serves the broad phase's bounds.
 
     ``rotation`` is ``[9, ...]``, the row-major entries of each box's rotation.
     """

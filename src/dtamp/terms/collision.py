@@ -69,7 +69,7 @@ from dtamp._collision import (
     capsule_capsule_distance,
     capsule_halfspace_distance,
     point_box_distance_batch,
-    point_segment_distance_batch,
+    point_segment_distance,
 )
 from dtamp._collision_model import collision_model, point_box_distance_np
 from dtamp._robot import RobotModel, random_configurations
@@ -123,7 +123,7 @@ _COMPONENT_FIRST = frozenset({"cc", "cf"})
 # [N, 3] points they took 0.25-0.33 ms of chain_5's cost evaluation.
 def _cb_bound(v, c):
     a, b, rotation, center, half = v[0:3], v[3:6], v[6:15], v[15:18], c[1:4]
-    sphere = point_segment_distance_batch(center, a, b) - _length(half)
+    sphere = point_segment_distance(center, a, b) - _length(half)
     midpoint = point_box_distance_batch(0.5 * (a + b), rotation, center, half) - 0.5 * _length(b - a)
     return jnp.maximum(sphere, midpoint) - c[0]
 
