@@ -62,31 +62,14 @@ def _paper_plan(result, with_wall: bool) -> bool:
     return {e.robot for e in events} == {"kinova"} and not pairs
 
 
-def chains() -> tuple[int, int]:
+def _sweep(names, variants, is_solved) -> tuple[int, int]:
+    """Solve every variant of every scene; ``is_solved(name, result)`` judges the outcome."""
     solved = total = 0
-    for arms in (2, 3, 4, 5):
-        base = dtamp.load_scene(ROOT / "scenes" / "paper" / f"chain_{arms}.yaml")
-        for name, scene in chain_variants(base):
-            result = dtamp.solve(scene)
-            handovers = len(result.handovers)
-            ok = result.converged and handovers == arms - 1
-            solved += ok
-            total += 1
-            print(
-                f"chain_{arms} {name:6s} {'OK ' if ok else 'BAD'} {result.report.status:26s} "
-                f"it {result.report.iterations:4d} solve {result.report.solve_s:.2f} s handovers {handovers}",
-                flush=True,
-            )
-    return solved, total
-
-
-def va() -> tuple[int, int]:
-    solved = total = 0
-    for name in ("wall", "no_wall"):
+    for name in names:
         base = dtamp.load_scene(ROOT / "scenes" / "paper" / f"{name}.yaml")
-        for label, scene in va_variants(base):
+        for label, scene in variants(base):
             result = dtamp.solve(scene)
-            ok = result.converged and _paper_plan(result, name == "wall")
+            ok = result.converged and is_solved(name, result)
             solved += ok
             total += 1
             plan = ", ".join(
@@ -99,6 +82,17 @@ def va() -> tuple[int, int]:
                 flush=True,
             )
     return solved, total
+
+
+def chains() -> tuple[int, int]:
+    def k_minus_one_handovers(name, result):
+        return len(result.handovers) == int(name.split("_")[1]) - 1
+
+    return _sweep([f"chain_{arms}" for arms in (2, 3, 4, 5)], chain_variants, k_minus_one_handovers)
+
+
+def va() -> tuple[int, int]:
+    return _sweep(["wall", "no_wall"], va_variants, lambda name, result: _paper_plan(result, name == "wall"))
 
 
 def main(argv: list[str]) -> None:
