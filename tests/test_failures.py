@@ -51,6 +51,40 @@ def test_unsolvable_scene_fails_honestly(tmp_path):
     assert any("block" in v["subject"] for v in data["violations"])
 
 
+def test_stall_rule():
+    from dtamp._solver import _stalled
+
+    tolerance = 1e-3
+    # Four growths that did not halve a violation far above tolerance: stalled.
+    assert _stalled([0.2, 0.2, 0.19, 0.19], 0.15, 4, tolerance)
+    # Halved over the last four growths, too few growths yet, near tolerance, or off: not stalled.
+    assert not _stalled([0.2, 0.2, 0.19, 0.19], 0.09, 4, tolerance)
+    assert not _stalled([0.2, 0.2, 0.19], 0.19, 4, tolerance)
+    assert not _stalled([1.4e-3, 1.4e-3, 1.3e-3, 1.3e-3], 1.2e-3, 4, tolerance)
+    assert not _stalled([0.2, 0.2, 0.19, 0.19], 0.19, 0, tolerance)
+
+
+def test_stalled_solve_ends_before_the_penalty_limit(tmp_path):
+    """An unreachable goal: the stall stop ends the solve sooner, with its own status."""
+    import dataclasses
+
+    import dtamp
+
+    path, doc = _unreachable_scene(tmp_path)
+    doc["solver"].update(check_reachability=False, max_iterations=300)
+    path.write_text(yaml.safe_dump(doc))
+    scene = dtamp.load_scene(path)
+    problem = dtamp.build_problem(scene)
+    stalled = dtamp.solve(scene, problem=problem).report
+    off = scene.replace(penalty=dataclasses.replace(scene.penalty, stall_growths=0))
+    limit = dtamp.solve(off, problem=problem).report
+    assert stalled.status == "violation_stalled" and not stalled.converged
+    assert limit.status == "constraints_not_satisfied" and limit.penalty[0] > stalled.penalty[0]
+    assert stalled.iterations < limit.iterations
+    # The stop gave up only what the remaining growths could not buy.
+    assert limit.largest_violation > 0.5 * stalled.largest_violation > 5 * scene.solver.violation_tolerance
+
+
 EARLIER = '{"earlier": true}\n'
 
 

@@ -101,6 +101,7 @@ CASES = [
         "cannot parse URDF",
     ),
     ("bad penalty growth", _set(["penalty"], {"growth": 1.0}), "penalty.growth", "must be > 1"),
+    ("negative stall growths", _set(["penalty"], {"stall_growths": -1}), "penalty.stall_growths", "must be >= 0"),
     (
         "unknown solver key",
         _set(["solver"], {"max_iteration": 3}),

@@ -204,6 +204,10 @@ class PenaltySettings:
     inequality: float = 1e6
     growth: float = 3.0
     max: float = 1e9
+    # End the solve (status violation_stalled) when this many consecutive
+    # growths did not halve a violation still above STALL_TOLERANCE_FACTOR
+    # times the tolerance; 0 turns it off. See docs/method.md, "Penalties".
+    stall_growths: int = 4
 
 
 @dataclasses.dataclass(frozen=True)
@@ -475,6 +479,10 @@ def _read_surface(reader: _Reader, node: Any, field: str) -> SurfaceSpec:
     )
 
 
+#: Integer settings for which 0 means "off"; every other one must be >= 1.
+_MAY_BE_ZERO = ("warmup_iterations", "stall_growths")
+
+
 def _read_dataclass(reader: _Reader, node: Any, field: str, cls: type) -> Any:
     defaults = cls()
     allowed = {f.name for f in dataclasses.fields(cls)}
@@ -486,7 +494,7 @@ def _read_dataclass(reader: _Reader, node: Any, field: str, cls: type) -> Any:
         if isinstance(default, bool):
             values[key] = reader.boolean(value, sub)
         elif isinstance(default, int):
-            values[key] = reader.integer(value, sub, minimum=0 if key == "warmup_iterations" else 1)
+            values[key] = reader.integer(value, sub, minimum=0 if key in _MAY_BE_ZERO else 1)
         elif isinstance(default, float):
             values[key] = reader.number(value, sub, minimum=None if key == "initial_weight" else 0.0)
         else:

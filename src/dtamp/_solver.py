@@ -9,7 +9,9 @@ refactored every iteration) or cholespy. A backtracking line search on
 the penalized cost means no step ever increases it, and a rejected or
 non-finite step raises the damping instead of moving. When the iterate is
 stationary for the current penalty weights but a constraint is still above
-tolerance, the weights grow by ``penalty.growth`` (up to ``penalty.max``).
+tolerance, the weights grow by ``penalty.growth`` (up to ``penalty.max``),
+unless the last ``penalty.stall_growths`` growths did not halve it (the solve
+then ends as ``violation_stalled``, see :func:`_stalled`).
 """
 
 from __future__ import annotations
@@ -31,6 +33,10 @@ _ARMIJO = 1e-4
 _MIN_STEP_FRACTION = 1.0 / 64.0
 _MAX_DAMPING = 1e10
 _SIMPLICIAL_MAX_SIZE = 5000
+#: The stall stop (``penalty.stall_growths``) ignores violations below this
+#: many tolerances: near-feasible solves may creep to the tolerance over many
+#: growths and converge (three_blocks.yaml: 1.45e-3 to 1.01e-3 over ten).
+STALL_TOLERANCE_FACTOR = 5.0
 
 
 class SparseCholesky:
@@ -249,6 +255,21 @@ ProgressFn = Callable[[IterationRecord], None]
 StopFn = Callable[[], str | None]
 
 
+def _stalled(earlier: list[float], largest: float, growths: int, tolerance: float) -> bool:
+    """Whether ``growths`` penalty growths failed to halve a violation well above tolerance.
+
+    At a regular stationary point of the penalized cost an equality's
+    violation falls like ``1/mu`` and an inequality's like ``mu^-1/2``: after
+    four growths by 3 (``mu`` times 81) by 81 or 9 times. Not even halving
+    means the iterate is at a stationary point of the violation itself, a
+    local minimum the remaining growths cannot leave (drawer_goal_on_top.yaml:
+    0.0126 to 0.0085 over twelve growths).
+    """
+    if growths <= 0 or len(earlier) < growths:
+        return False
+    return largest > STALL_TOLERANCE_FACTOR * tolerance and largest > 0.5 * earlier[-growths]
+
+
 def gauss_newton(
     problem: Problem,
     x0: np.ndarray,
@@ -301,6 +322,8 @@ def gauss_newton(
         status = "non_finite_initial"
     iteration = 0
     failures = 0
+    # The largest violation at each stationary point that grew the penalty.
+    growth_violations: list[float] = []
     while np.isfinite(cost) and iteration < settings.max_iterations:
         stop_reason = should_stop() if should_stop else None
         if stop_reason:
@@ -370,6 +393,10 @@ def gauss_newton(
             if mu[0] * penalty.growth > penalty.max * (1 + 1e-12):
                 status = "constraints_not_satisfied"
                 break
+            if _stalled(growth_violations, largest, penalty.stall_growths, settings.violation_tolerance):
+                status = "violation_stalled"
+                break
+            growth_violations.append(largest)
             mu = mu * penalty.growth
             damping = max(damping, settings.initial_damping)
             failures = 0
