@@ -41,6 +41,8 @@ def test_unsolvable_scene_fails_honestly(tmp_path):
     proc = _dtamp("solve", str(path), "--out", str(out), timeout=600)
     assert proc.returncode == 1, proc.stderr
     assert "NO VALID PLAN" in proc.stderr
+    # The status's hint follows the violations (this solve ends on its 60 iterations).
+    assert "solver.max_iterations was reached" in proc.stderr.split("NO VALID PLAN")[1]
     assert "plan:" not in proc.stdout
     data = json.loads((out / "result.json").read_text())
     assert data["converged"] is False and data["valid"] is False

@@ -20,12 +20,13 @@ EXIT_OK, EXIT_INFEASIBLE, EXIT_INPUT, EXIT_INTERRUPTED = 0, 1, 2, 130
 _INTERRUPT_GRACE_S = 0.5
 
 
-#: What a failed solve's status tells the user to try (printed under NO VALID PLAN).
+#: What a failed solve's status tells the user to try (printed after its largest violations).
 _FAILURE_HINTS = {
     "violation_stalled": (
         "Growing the penalty stopped reducing the violation (penalty.stall_growths): the iterate is a local "
-        "minimum of the violation. Another initialization (solver.object_init, solver.weight_init, "
-        "solver.initial_damping) or more segments may reach a feasible plan."
+        "minimum of the violation (the five largest are listed above). If the task is feasible, another "
+        "initialization (solver.object_init, solver.weight_init, solver.initial_damping) or more nodes "
+        "may reach a plan."
     ),
     "constraints_not_satisfied": (
         "The penalty reached penalty.max with a violation above tolerance; a larger penalty.max or another "
@@ -184,15 +185,15 @@ def _run_solve(
         print(result.timeline())
     else:
         print("NO VALID PLAN: the solve did not reach a feasible solution.", file=sys.stderr)
-        hint = _FAILURE_HINTS.get(result.report.status)
-        if hint:
-            print(hint, file=sys.stderr)
         for detail in result.problem.violation_details(result.x)[:5]:
             when = "" if detail["t"] is None else f"t = {detail['t']:6.2f} s"
             print(
                 f"  {detail['family']:<16} {detail['subject']:<24} {when:<12}  violation {detail['amount']:.3g}",
                 file=sys.stderr,
             )
+        hint = _FAILURE_HINTS.get(result.report.status)
+        if hint:
+            print(hint, file=sys.stderr)
     target = target_for(result.report.status)
     if target is not None:
         path = result.save(target)
