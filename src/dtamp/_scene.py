@@ -206,7 +206,7 @@ class PenaltySettings:
     max: float = 1e9
     # End the solve (status violation_stalled) when this many consecutive
     # growths did not halve a violation still above STALL_TOLERANCE_FACTOR
-    # times the tolerance; 0 turns it off. See docs/method.md, "Penalties".
+    # times the tolerance; 0 turns it off. See docs/method.md, "Stall stop".
     stall_growths: int = 4
 
 
