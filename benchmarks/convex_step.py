@@ -188,6 +188,10 @@ def main() -> int:
     parser.add_argument("--near", type=float, default=0.005, help="modelled rows: within this of their bound (m)")
     parser.add_argument("--all-inequalities", action="store_true", help="model every inequality family too")
     parser.add_argument("--inner", type=int, default=8, help="Newton steps on the model")
+    parser.add_argument("--plain-warmup", action="store_true", help="the warm-up stage with the solver's own step")
+    parser.add_argument(
+        "--plain-first", action="store_true", help="the solver's own step until the first stationary point"
+    )
     parser.add_argument("--out", default="out/convex_step")
     args = parser.parse_args()
     scene = dtamp.load_scene(args.scene, overrides=args.overrides)
@@ -196,10 +200,19 @@ def main() -> int:
     stepper = ConvexStep(problem, args.near, args.all_inequalities, args.inner)
     start = time.perf_counter()
     x, settings, warmup = initial_guess(problem), scene.solver, 0
-    if settings.warmup_iterations > 0:
+    if settings.warmup_iterations > 0 and args.plain_warmup:
+        stage = dataclasses.replace(settings, max_iterations=settings.warmup_iterations)
+        x, first = gauss_newton(problem, x, stage, scene.penalty, frozen=warmup_mask(problem))
+        warmup = first.iterations
+    elif settings.warmup_iterations > 0:
         x, warmup, _, _ = stepper.solve(
             x, settings, scene.penalty, frozen=warmup_mask(problem), max_iterations=settings.warmup_iterations
         )
+    if args.plain_first:
+        # Stops at the first stationary point: one more growth would pass penalty.max.
+        first_stage = dataclasses.replace(scene.penalty, max=scene.penalty.equality)
+        x, first = gauss_newton(problem, x, settings, first_stage)
+        warmup += first.iterations
     x, iterations, evaluations, status = stepper.solve(x, settings, scene.penalty)
     _, report = gauss_newton(problem, x, dataclasses.replace(settings, max_iterations=0), scene.penalty)
     result = Result(scene, problem, x, dataclasses.replace(report, status=status, converged=status == "converged"))
