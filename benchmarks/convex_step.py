@@ -22,8 +22,10 @@ the point. The result is written like ``dtamp solve`` does, for
 ``dtamp check``.
 
 Run by hand: ``python benchmarks/convex_step.py SCENE [--set KEY=VALUE ...]
-[--out DIR]``. Measured 2026-12-15 in docs/method.md ("A step model that sees
-the obstacles").
+[--near M] [--all-inequalities] [--plain-warmup] [--plain-first] [--out DIR]``
+(``--plain-warmup``: the solver's own step in the warm-up stage, the better
+recipe). Measured 2026-12-15 in docs/method.md ("A step model that sees the
+obstacles").
 """
 
 from __future__ import annotations
