@@ -46,31 +46,22 @@ import scipy.sparse as sp  # noqa: E402
 import dtamp  # noqa: E402
 from dtamp._plan import Result  # noqa: E402
 from dtamp._solver import gauss_newton  # noqa: E402
-from dtamp._transcription import initial_guess, warmup_mask  # noqa: E402
+from dtamp._transcription import _family_terms, initial_guess, warmup_mask  # noqa: E402
 
 
 def family_functions(problem):
-    """Per family: name, kind, weight, indices and a jitted ``x -> (values, Jacobian)``."""
+    """Per family: name, kind, weight, indices and a jitted ``x -> (values, Jacobian)``.
+
+    The solver's own ``_family_terms``: as an objective of weight 1 it returns
+    the raw values and Jacobian (the family's ``linearize`` or autodiff).
+    """
     out = []
     for fam, spec, (idx, params, weight) in zip(problem.families, problem._spec, problem._data, strict=True):
         residual, kind, mode = spec[0], spec[1], spec[2]
-        if callable(mode):
 
-            def fn(x, idx=idx, params=params, mode=mode):
-                return jax.vmap(mode)(x[idx], params)
-
-        else:
-            differentiate = jax.jacfwd if mode == "fwd" else jax.jacrev
-
-            def both(local, p, residual=residual):
-                value = residual(local, p)
-                return value, value
-
-            batched = jax.vmap(differentiate(both, has_aux=True))
-
-            def fn(x, idx=idx, params=params, batched=batched):
-                jac, value = batched(x[idx], params)
-                return value, jac
+        def fn(x, residual=residual, mode=mode, idx=idx, params=params):
+            value, _, jac = _family_terms(residual, "objective", 1.0, mode, x, None, idx, params)
+            return value, jac
 
         out.append((fam.name, kind, float(weight), np.asarray(idx), jax.jit(fn)))
     return out
