@@ -1,7 +1,8 @@
 """Robustness of the paper scenes to small changes.
 
-Run by hand: ``python benchmarks/robustness.py [chains] [va]`` (both by
-default).
+Run by hand: ``python benchmarks/robustness.py [chains] [va] [--set KEY=VALUE ...]``
+(both parts by default; ``--set`` changes a scene field of every variant,
+e.g. ``--set solver.step_model=collision_cubic``).
 
 * chains: chain_2..chain_5 with T in {7, 8, 10, 11} s and with start and
   goal moved 5 cm either way across the lane; a variant is solved when it
@@ -62,11 +63,15 @@ def _paper_plan(result, with_wall: bool) -> bool:
     return {e.robot for e in events} == {"kinova"} and not pairs
 
 
+#: Scene fields changed in every variant (``--set``).
+OVERRIDES: list[str] = []
+
+
 def _sweep(names, variants, is_solved) -> tuple[int, int]:
     """Solve every variant of every scene; ``is_solved(name, result)`` judges the outcome."""
     solved = total = 0
     for name in names:
-        base = dtamp.load_scene(ROOT / "scenes" / "paper" / f"{name}.yaml")
+        base = dtamp.load_scene(ROOT / "scenes" / "paper" / f"{name}.yaml", overrides=OVERRIDES)
         for label, scene in variants(base):
             result = dtamp.solve(scene)
             ok = result.converged and is_solved(name, result)
@@ -97,6 +102,10 @@ def va() -> tuple[int, int]:
 
 def main(argv: list[str]) -> None:
     parts = {"chains": chains, "va": va}
+    while "--set" in argv:
+        at = argv.index("--set")
+        OVERRIDES.append(argv[at + 1])
+        del argv[at : at + 2]
     for part in argv or list(parts):
         if part not in parts:
             sys.exit(f"unknown part {part!r}: choose from {', '.join(parts)}")

@@ -240,6 +240,13 @@ class SolverSettings:
     # before any weight may collapse (the two-stage initialization of V-B).
     warmup_iterations: int = 15
     warmup_freeze_weights: bool = True
+    # "gauss_newton", or "collision_cubic": after the warm-up, every collision
+    # row within near_distance (m) of its bound enters the step's model as
+    # the cubic penalty of its linearization, minimized by at most
+    # model_newton_steps Newton steps (docs/method.md, "Step model").
+    step_model: str = "gauss_newton"
+    near_distance: float = 0.005
+    model_newton_steps: int = 8
 
 
 @dataclasses.dataclass(frozen=True, eq=False)
@@ -506,6 +513,8 @@ def _read_dataclass(reader: _Reader, node: Any, field: str, cls: type) -> Any:
         raise reader.fail(_join(field, "weight_init"), "must be 'uniform' or 'reach'")
     if cls is SolverSettings and result.grasp_init not in ("center", "alternate"):
         raise reader.fail(_join(field, "grasp_init"), "must be 'center' or 'alternate'")
+    if cls is SolverSettings and result.step_model not in ("gauss_newton", "collision_cubic"):
+        raise reader.fail(_join(field, "step_model"), "must be 'gauss_newton' or 'collision_cubic'")
     if cls is CollisionSettings and result.samples_per_segment < 2:
         raise reader.fail(_join(field, "samples_per_segment"), "must be >= 2 (both ends of every segment)")
     if cls is SolverSettings and result.initial_weight > 1.0:

@@ -25,6 +25,7 @@ import numpy as np
 import scipy.sparse
 
 from dtamp._scene import PenaltySettings, SolverSettings
+from dtamp._step_model import CollisionCubicModel
 from dtamp._transcription import Problem
 
 __all__ = ["BandedCholesky", "IterationRecord", "SolveReport", "SparseCholesky", "gauss_newton", "make_factorization"]
@@ -308,11 +309,24 @@ def gauss_newton(
     # frozen variables removed) let far robots' weights collapse.
     frozen_diagonal = problem.diagonal_positions[~free]
 
-    compile_s = problem.compile()
+    # The step model that sees the collision rows near contact (not in the
+    # warm-up stage, where it was measured to help less: docs/method.md).
+    model = None
+    if settings.step_model == "collision_cubic" and frozen is None:
+        model = CollisionCubicModel(problem, settings.model_newton_steps)
+    near = settings.near_distance if model is not None else 0.0
+
+    compile_s = problem.compile(near_rows=model is not None)
+
+    def linearize(point: np.ndarray, weights: np.ndarray) -> tuple[float, np.ndarray, np.ndarray, dict, list]:
+        if model is None:
+            return (*problem.linearize(point, tuple(weights)), [])
+        return problem.linearize_with_near_rows(point, tuple(weights), near)
+
     solve_start = time.perf_counter()
     # The cost first: the linearization at the same point reuses its collision values.
-    objective = problem.cost(x, tuple(mu))[1]
-    cost, grad, hess, violations = problem.linearize(x, tuple(mu))
+    objective = problem.cost(x, tuple(mu), near)[1]
+    cost, grad, hess, violations, near_rows = linearize(x, mu)
 
     damping = settings.initial_damping
     history: list[IterationRecord] = []
@@ -330,11 +344,16 @@ def gauss_newton(
             status = stop_reason
             break
         grad_free = np.where(free, grad, 0.0)
-        data = hess.copy()
-        data[problem.diagonal_positions] += damping
-        data[frozen_diagonal] += 1.0
         try:
-            step = -chol.solve(data, grad_free)
+            if near_rows and model is not None:
+                # Armijo on the model's predicted decrease instead of the slope.
+                step, slope = model.step(near_rows, float(mu[1]), hess, grad, damping, chol.solve)
+            else:
+                data = hess.copy()
+                data[problem.diagonal_positions] += damping
+                data[frozen_diagonal] += 1.0
+                step = np.where(free, -chol.solve(data, grad_free), 0.0)
+                slope = 2.0 * float(grad_free @ step)
         except np.linalg.LinAlgError:
             damping *= 10.0
             failures += 1
@@ -342,13 +361,11 @@ def gauss_newton(
                 status = "factorization_failed"
                 break
             continue
-        step = np.where(free, step, 0.0)
-        slope = 2.0 * float(grad_free @ step)
         alpha, accepted = 1.0, False
         trial, trial_cost, trial_objective = x, cost, objective
         while alpha >= _MIN_STEP_FRACTION:
             trial = x + alpha * step
-            trial_cost, trial_objective = problem.cost(trial, tuple(mu))
+            trial_cost, trial_objective = problem.cost(trial, tuple(mu), near)
             if np.isfinite(trial_cost) and trial_cost <= cost + _ARMIJO * alpha * slope:
                 accepted = True
                 break
@@ -366,7 +383,7 @@ def gauss_newton(
             x = trial
             previous = cost
             objective = trial_objective
-            cost, grad, hess, violations = problem.linearize(x, tuple(mu))
+            cost, grad, hess, violations, near_rows = linearize(x, mu)
             damping = max(damping / 3.0, 1e-12) if alpha == 1.0 else min(damping * 2.0, _MAX_DAMPING)
             step_norm = float(np.max(np.abs(alpha * step)))
             largest = max(violations.values(), default=0.0)
@@ -400,14 +417,14 @@ def gauss_newton(
             mu = mu * penalty.growth
             damping = max(damping, settings.initial_damping)
             failures = 0
-            cost, grad, hess, violations = problem.linearize(x, tuple(mu))
+            cost, grad, hess, violations, near_rows = linearize(x, mu)
 
     largest = max(violations.values(), default=0.0)
     if status == "max_iterations" and largest <= settings.violation_tolerance and history:
         # Ran out of iterations while feasible: usable, but say so.
         status = "max_iterations_feasible"
     solve_s = time.perf_counter() - solve_start
-    objective = problem.cost(x, tuple(mu))[1]
+    objective = problem.cost(x, tuple(mu), near)[1]
     report = SolveReport(
         variables=problem.size,
         residual_rows=problem.rows,

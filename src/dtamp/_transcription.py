@@ -118,6 +118,9 @@ class ResidualFamily:
     #: since a satisfied inequality contributes nothing to the cubic penalty,
     #: its gradient or J^T J.
     active_fraction: float | None = None
+    #: An inequality family whose rows near their bound enter the solver's
+    #: step model as cubic penalties (``solver.step_model: collision_cubic``).
+    near_model: bool = False
     #: Optional ``batch_residual(locals [I, L], params) -> [I, m]``: the values
     #: of all instances at once, for the cost (the line search) and for
     #: finding the violated instances, in place of ``vmap(residual)``. For an
@@ -134,6 +137,35 @@ class ResidualFamily:
     def instances(self) -> int:
         """Number of instances I."""
         return int(self.indices.shape[0])
+
+
+@dataclasses.dataclass(frozen=True)
+class NearRows:
+    """An inequality family's modelled rows (:meth:`Problem.linearize_with_near_rows`).
+
+    ``n`` instances of ``m`` rows over ``L`` gathered variables.
+    """
+
+    family: str
+    #: The family's position in ``Problem.families``.
+    position: int
+    #: The family's weight (its rows enter the cost as weight * mu * max(0, -c)^3).
+    weight: float
+    #: [n] the instances (positions in the family).
+    instances: np.ndarray
+    #: [n, m] row values c.
+    values: np.ndarray
+    #: [n, m, L] their Jacobians dc / dx_local.
+    jacobian: np.ndarray
+    #: [n, L] the gathered variables.
+    indices: np.ndarray
+    #: [n, L * L] where each block entry goes in the J^T J data (nnz: dropped).
+    targets: np.ndarray
+    #: [n, m] the modelled rows: violated, or a collision row within ``near``.
+    rows: np.ndarray
+    #: Whether the rows' Gauss-Newton terms are in the linearization's
+    #: J^T J and J^T r (families without an active set).
+    in_hessian: bool
 
 
 @dataclasses.dataclass(frozen=True, eq=False)
@@ -287,12 +319,15 @@ class Problem:
             functools.partial(_linearize_impl, self._spec, size=self.size, nnz=self.hessian_nnz)
         )
         self._cost: Callable[..., Any] = jax.jit(functools.partial(_cost_impl, self._spec, self._tables))
+        self._near: Callable[..., Any] = jax.jit(functools.partial(_near_impl, self._spec, self._near_capacities))
         self._compiled = False
+        self._near_compiled = False
         # The point of the last cost evaluation and the violated instances
         # of the active-set families there (device arrays): the linearization
         # that follows an accepted line-search step reuses them instead of
-        # evaluating those families' values again.
-        self._last_cost: tuple[np.ndarray, tuple] | None = None
+        # evaluating those families' values again. Also the instances with a
+        # row within ``near`` of its bound, and the penalty and cost there.
+        self._last_cost: tuple[np.ndarray, tuple, tuple, float, tuple[float, float], float] | None = None
 
     # -- structure ---------------------------------------------------------
     def _analyse(self) -> None:
@@ -352,6 +387,14 @@ class Problem:
             )
         )
         self._rows_per_instance = {id(f): self._family_rows(f) for f in self.families}
+        self._near_capacities = tuple(_near_capacity(f) for f in self.families)
+        # Per family, where each instance's L x L Jacobian block goes in the
+        # J^T J data (``hessian_nnz`` for entries above the diagonal), for
+        # the host-side step model of the solver (:meth:`near_rows`).
+        self._block_targets = tuple(
+            np.repeat(target.reshape(f.instances // run, -1), run, axis=0)
+            for f, run, target in zip(self.families, self._runs, targets, strict=True)
+        )
         self._spec = tuple(
             (
                 f.residual,
@@ -402,16 +445,23 @@ class Problem:
         return [(f.name, f.kind, f.instances, f.instances * self._rows_per_instance[id(f)]) for f in self.families]
 
     # -- evaluation --------------------------------------------------------
-    def compile(self) -> float:
+    def compile(self, near_rows: bool = False) -> float:
         """Compile the linearization and cost kernels; returns the seconds spent.
 
         Called by the solver before iterating, so that compilation and solving
         are timed apart. With the persistent cache (:mod:`dtamp._config`) a
         later process loads the kernels instead of compiling them.
+        ``near_rows``: also the kernel of :meth:`near_rows` (the step model).
         """
-        if self._compiled:
-            return 0.0
         start = time.perf_counter()
+        if not self._compiled:
+            self._compile_kernels()
+        if near_rows and not self._near_compiled:
+            self.linearize_with_near_rows(np.zeros(self.size), (1.0, 1.0), 0.0)
+            self._near_compiled = True
+        return time.perf_counter() - start
+
+    def _compile_kernels(self) -> None:
         x, penalty = jnp.zeros(self.size), jnp.ones(2)
         families = zip(self.families, self._spec, strict=True)
         violated = tuple(np.zeros(f.instances, dtype=bool) for f, spec in families if spec[3])
@@ -419,7 +469,7 @@ class Problem:
             self._kernel_key(),
             {
                 "linearize": (self._linearize, (x, penalty, self._data, self._scatter, violated)),
-                "cost": (self._cost, (x, penalty, self._data, self._shared)),
+                "cost": (self._cost, (x, penalty, jnp.zeros(()), self._data, self._shared)),
             },
         )
         if loaded is not None:
@@ -427,7 +477,6 @@ class Problem:
         self.linearize(np.zeros(self.size), (1.0, 1.0))
         self.cost(np.zeros(self.size), (1.0, 1.0))
         self._compiled = True
-        return time.perf_counter() - start
 
     def _kernel_key(self) -> str | None:
         """Identity of the compiled kernels, or None when it cannot be known.
@@ -477,12 +526,81 @@ class Problem:
         )
         return float(cost), np.asarray(grad), np.asarray(hess), self._violations(raw)
 
-    def cost(self, x: np.ndarray, penalty: tuple[float, float]) -> tuple[float, float]:
-        """(total cost, objective part) at x."""
+    def cost(self, x: np.ndarray, penalty: tuple[float, float], near: float = 0.0) -> tuple[float, float]:
+        """(total cost, objective part) at x.
+
+        ``near``: also note the active-set families' instances with a row
+        below ``near``, for :meth:`linearize_with_near_rows` at this point.
+        """
         x = np.asarray(x, dtype=np.float64)
-        total, objective, violated = self._cost(x, np.asarray(penalty, dtype=np.float64), self._data, self._shared)
-        self._last_cost = (x.copy(), violated)
+        total, objective, violated, close = self._cost(
+            x, np.asarray(penalty, dtype=np.float64), np.float64(near), self._data, self._shared
+        )
+        self._last_cost = (x.copy(), violated, close, near, tuple(map(float, penalty)), float(total))
         return float(total), float(objective)
+
+    def linearize_with_near_rows(
+        self, x: np.ndarray, penalty: tuple[float, float], near: float
+    ) -> tuple[float, np.ndarray, np.ndarray, dict, list[NearRows]]:
+        """:meth:`linearize` for the solver's step model, and the rows it models.
+
+        The rows: every collision row within ``near`` of its bound (satisfied
+        or not) and every violated inequality row, with values and Jacobians
+        at x. The active-set (robot collision) families are left out of
+        ``J^T r`` and ``J^T J``: all their violated rows are among those
+        rows, which the step model takes as they are (``in_hessian`` False),
+        so they are differentiated once. The cost is :meth:`cost`'s at x and
+        the violations include theirs.
+        """
+        x = np.asarray(x, dtype=np.float64)
+        last = self._last_cost
+        if last is None or not np.array_equal(last[0], x) or last[3] != near or last[4] != tuple(penalty):
+            self.cost(x, penalty, near)
+        assert self._last_cost is not None
+        # Device arrays like the cost's masks, which compile() passed too:
+        # NumPy ones would make the kernel compile again (1.5 s).
+        no_violations = tuple(jnp.zeros_like(m) for m in self._last_cost[1])
+        _, grad, hess, raw = self._linearize(
+            x, np.asarray(penalty, dtype=np.float64), self._data, self._scatter, no_violations
+        )
+        violations = self._violations(raw)
+        rows = self._near_rows(x)
+        for part in rows:
+            if not part.in_hessian and part.values.size:
+                worst = float(np.max(np.maximum(0.0, -part.values)))
+                violations[part.family] = max(violations.get(part.family, 0.0), worst)
+        return self._last_cost[5], np.asarray(grad), np.asarray(hess), violations, rows
+
+    def _near_rows(self, x: np.ndarray) -> list[NearRows]:
+        """Per inequality family, the instances with a modelled row at x (the last cost point)."""
+        assert self._last_cost is not None and np.array_equal(self._last_cost[0], x)
+        near = self._last_cost[3]
+        parts = self._near(x, self._data, self._last_cost[2])
+        out = []
+        positions = [k for k, capacity in enumerate(self._near_capacities) if capacity]
+        for k, (order, count, value, jac) in zip(positions, parts, strict=True):
+            count = int(count)
+            if count == 0:
+                continue
+            fam = self.families[k]
+            instances = np.asarray(order)[:count]
+            value = np.asarray(value)[:count]
+            rows = np.asarray(_near_mask(value, near if fam.near_model else 0.0))
+            out.append(
+                NearRows(
+                    family=fam.name,
+                    position=k,
+                    weight=float(fam.weight),
+                    instances=instances,
+                    values=value,
+                    jacobian=np.asarray(jac)[:count].reshape(count, value.shape[1], -1),
+                    indices=fam.indices[instances].astype(np.int64),
+                    targets=self._block_targets[k][instances].astype(np.int64),
+                    rows=rows,
+                    in_hessian=not self._spec[k][3],
+                )
+            )
+        return out
 
     def _violations(self, raw: tuple) -> dict[str, float]:
         result: dict[str, float] = {}
@@ -626,14 +744,14 @@ def _linearize_impl(spec, x, penalty, data, scatter, violated, size, nnz):
     return cost, grad, hess, tuple(raw)
 
 
-def _cost_impl(spec, tables, x, penalty, data, shared):
-    """Total cost, its objective part and, per active-set family, its violated instances."""
+def _cost_impl(spec, tables, x, penalty, near, data, shared):
+    """Total cost, its objective part and, per active-set family, its violated and near instances."""
     functions, reads = tables
     table_data, family_rows = shared
     values = [jax.vmap(fn)(x[idx], params) for fn, (idx, params) in zip(functions, table_data, strict=True)]
     total = jnp.zeros(())
     objective = jnp.zeros(())
-    violated = []
+    violated, close = [], []
     for (_, kind, _, capacity, _, batch), (idx, params, weight), read, rows in zip(
         spec, data, reads, family_rows, strict=True
     ):
@@ -644,6 +762,7 @@ def _cost_impl(spec, tables, x, penalty, data, shared):
         if capacity:
             # A non-finite row counts as violated, so that it reaches the cost.
             violated.append(jnp.any(~(value >= 0.0), axis=1))
+            close.append(jnp.any(_near_mask(value, near), axis=1))
         if kind == "objective":
             part = weight * jnp.sum(value * value)
             objective = objective + part
@@ -652,7 +771,84 @@ def _cost_impl(spec, tables, x, penalty, data, shared):
         else:
             part = weight * penalty[1] * jnp.sum(jnp.maximum(0.0, -value) ** 3)
         total = total + part
-    return total, objective, tuple(violated)
+    return total, objective, tuple(violated), tuple(close)
+
+
+def _near_mask(value, near):
+    """Rows below ``near`` (non-finite ones included), except rows exactly at 0.
+
+    A row at exactly 0 is, in practice, a hand-object collision row switched
+    off by its association weight (``hand_switch`` in terms/collision.py):
+    zero with a zero Jacobian, so it adds nothing to the step model, and a
+    held object's rows would otherwise make most of its instances near.
+    """
+    return ~(value >= near) & (value != 0.0)
+
+
+def _near_capacity(family: ResidualFamily) -> int:
+    """Instances the step model may take from a family (0: none); all of a family without an active set."""
+    if family.kind != "inequality":
+        return 0
+    return family.instances
+
+
+#: The step model differentiates an active-set family's near instances this
+#: many chunks at most (one chunk, 1/8 of the family, when few are near).
+NEAR_CHUNKS = 8
+
+
+def _near_impl(spec, capacities, x, data, close):
+    """Per inequality family: its near instances (first), their count, values and raw Jacobians.
+
+    ``close``: the cost's near instances of every active-set family. Such a
+    family is differentiated ``NEAR_CHUNKS``-th of its instances at a time,
+    only as many chunks as it has near instances; the others whole (the
+    host keeps their modelled rows).
+    """
+    out = []
+    masks = iter(close)
+    for (residual, _, mode, active, _, _), (idx, params, _), capacity in zip(spec, data, capacities, strict=True):
+        mask = next(masks) if active else None
+        if not capacity:
+            continue
+        if mask is None:
+            # Small families: every instance; the host keeps the near rows.
+            value, _, jac = _family_terms(residual, "objective", 1.0, mode, x, None, idx, params)
+            out.append((jnp.arange(idx.shape[0]), jnp.asarray(idx.shape[0]), value, jac))
+            continue
+        out.append(_near_chunks(residual, mode, x, idx, params, mask))
+    return tuple(out)
+
+
+def _near_chunks(residual, mode, x, idx, params, mask):
+    """An active-set family's near instances (first), count, values and raw Jacobians, by chunks."""
+    count = jnp.sum(mask)
+    chunk = -(-idx.shape[0] // NEAR_CHUNKS)
+    order = jnp.nonzero(mask, size=chunk * NEAR_CHUNKS, fill_value=0)[0]
+
+    def terms(picked):
+        sub = jax.tree_util.tree_map(lambda a: a[picked], params)
+        value, _, jac = _family_terms(residual, "objective", 1.0, mode, x, None, idx[picked], sub)
+        return value, jac
+
+    value_shape, jac_shape = jax.eval_shape(terms, order[:chunk])
+
+    def body(state):
+        c, values, jacs = state
+        start = c * chunk
+        value, jac = terms(jax.lax.dynamic_slice(order, (start,), (chunk,)))
+        zero = jnp.zeros((), start.dtype)
+        values = jax.lax.dynamic_update_slice(values, value, (start, zero))
+        jacs = jax.lax.dynamic_update_slice(jacs, jac, (start, zero, zero))
+        return c + 1, values, jacs
+
+    state = (
+        jnp.zeros((), jnp.int32),
+        jnp.zeros((order.shape[0], *value_shape.shape[1:])),
+        jnp.zeros((order.shape[0], *jac_shape.shape[1:])),
+    )
+    _, values, jacs = jax.lax.while_loop(lambda st: st[0] * chunk < count, body, state)
+    return order, count, values, jacs
 
 
 def _run_length(indices: np.ndarray) -> int:

@@ -661,6 +661,7 @@ class _Builder:
                 # Object-object and object-environment rows are cheap, and a
                 # resting object touches its surface: no active set for them.
                 active_fraction=ACTIVE_FRACTION if active_set else None,
+                near_model=True,
                 shared=tuple((self.robot_table(i), np.array(r)) for i, r in zip(robots, rows, strict=True))
                 if active_set
                 else (),

@@ -1,0 +1,125 @@
+"""The collision step model (``solver.step_model: collision_cubic``)."""
+
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+import pytest
+
+import dtamp
+from dtamp._solver import gauss_newton, make_factorization
+from dtamp._step_model import CollisionCubicModel, _Rows
+from dtamp._transcription import initial_guess, warmup_mask
+from dtamp.check import check_result
+
+from .conftest import SCENES
+
+NEAR = 0.005
+
+
+@pytest.fixture(scope="module")
+def wall_after_warmup():
+    """wall.yaml's problem at the end of its warm-up stage, linearized with near rows."""
+    scene = dtamp.load_scene(SCENES / "paper" / "wall.yaml", overrides=["solver.step_model=collision_cubic"])
+    problem = dtamp.build_problem(scene)
+    stage = dataclasses.replace(scene.solver, max_iterations=scene.solver.warmup_iterations)
+    x, _ = gauss_newton(problem, initial_guess(problem), stage, scene.penalty, frozen=warmup_mask(problem))
+    mu = (scene.penalty.equality, scene.penalty.inequality)
+    plain = problem.linearize(x, mu)
+    _, grad, hess, _, near = problem.linearize_with_near_rows(x, mu, NEAR)
+    return scene, problem, x, mu, grad, hess, near, plain
+
+
+def _gauss_newton_step(problem, hess, grad, damping):
+    data = hess.copy()
+    data[problem.diagonal_positions] += damping
+    return -make_factorization(problem).solve(data, grad)
+
+
+def test_without_near_rows_the_model_step_is_the_gauss_newton_step(wall_after_warmup):
+    _, problem, _, mu, grad, hess, _, _ = wall_after_warmup
+    chol = make_factorization(problem)
+    step, predicted = CollisionCubicModel(problem, 8).step([], mu[1], hess, grad, 1.0, chol.solve)
+    expected = _gauss_newton_step(problem, hess, grad, 1.0)
+    np.testing.assert_allclose(step, expected, rtol=1e-8, atol=1e-10)
+    # The predicted change is that of the damped quadratic model, twice over (cost = ||r||^2).
+    assert predicted == pytest.approx(float(grad @ step), rel=1e-6)
+
+
+def test_leaving_the_active_set_families_out_is_exact(wall_after_warmup):
+    """The model's linearization plus the left-out rows' Gauss-Newton terms is the solver's."""
+    _, problem, _, mu, grad, hess, near, (plain_cost, plain_grad, plain_hess, plain_violations) = wall_after_warmup
+    cost, *_ = problem.linearize_with_near_rows(wall_after_warmup[2], mu, NEAR)
+    assert cost == pytest.approx(plain_cost, rel=1e-10)
+    grad, hess = grad.copy(), hess.copy()
+    left_out = 0
+    for part in near:
+        if part.in_hessian:
+            continue
+        rows = _Rows(part, mu[1])
+        v = rows.violation(np.zeros(problem.size))
+        left_out += int((v > 0).sum())
+        grad += rows.gradient(-1.5 * rows.weights * v**2, problem.size)
+        block = rows.hessian(2.25 * rows.weights * v, problem.hessian_nnz)
+        if block is not None:
+            hess += block
+    assert left_out > 0, "some robot collision rows are violated after the warm-up"
+    np.testing.assert_allclose(grad, plain_grad, rtol=1e-9, atol=1e-9 * np.abs(plain_grad).max())
+    np.testing.assert_allclose(hess, plain_hess, rtol=1e-9, atol=1e-9 * np.abs(plain_hess).max())
+    violations = problem.linearize_with_near_rows(wall_after_warmup[2], mu, NEAR)[3]
+    assert violations == pytest.approx(plain_violations, rel=1e-9, abs=1e-12)
+
+
+def test_near_rows_are_exact_and_include_satisfied_ones(wall_after_warmup):
+    """Values and Jacobians of the near rows match the family's own, and satisfied rows are in."""
+    _, problem, x, _, _, _, near, _ = wall_after_warmup
+    assert near, "the warm-up ends with collision rows near contact"
+    satisfied = 0
+    for rows in near:
+        fam = problem.families[rows.position]
+        for k, instance in enumerate(rows.instances[:4]):
+            np.testing.assert_array_equal(rows.indices[k], fam.indices[instance])
+            params = {key: value[instance] for key, value in fam.params.items()}
+            value = np.asarray(fam.residual(x[fam.indices[instance]], params))
+            np.testing.assert_allclose(rows.values[k], value, atol=1e-9)
+        assert (rows.values[rows.rows] < NEAR).all()
+        satisfied += int(((rows.values >= 0) & rows.rows).sum())
+    assert satisfied > 0
+
+
+def test_model_step_sees_the_rows_a_gauss_newton_step_would_cross(wall_after_warmup):
+    """The model's step violates the linearized near rows far less than the Gauss-Newton step."""
+    _, problem, _, mu, grad, hess, near, (_, plain_grad, plain_hess, _) = wall_after_warmup
+    chol = make_factorization(problem)
+    damping = 1e-2
+    model = CollisionCubicModel(problem, 8)
+    step, predicted = model.step(near, mu[1], hess, grad, damping, chol.solve)
+    plain = _gauss_newton_step(problem, plain_hess, plain_grad, damping)
+
+    def crossed(d):
+        worst = 0.0
+        for rows in near:
+            linear = rows.values + np.einsum("nml,nl->nm", rows.jacobian, d[rows.indices])
+            worst = max(worst, float(np.max(np.where(rows.rows, -linear, 0.0), initial=0.0)))
+        return worst
+
+    assert crossed(plain) > 0.05, "the plain step crosses a near row by more than 5 cm"
+    assert crossed(step) < 0.25 * crossed(plain)
+    assert predicted < 0.0
+
+
+def test_wall_with_the_step_model_gives_the_paper_plan(tmp_path):
+    """V-A with the step model: the UR5 picks and hands over to the Kinova, in fewer iterations."""
+    scene = dtamp.load_scene(SCENES / "paper" / "wall.yaml", overrides=["solver.step_model=collision_cubic"])
+    result = dtamp.solve(scene)
+    assert result.converged, result.report.status
+    picks = [e for e in result.events if e.type == "pick"]
+    assert picks[0].robot == "ur5"
+    assert [(e.source, e.target) for e in result.handovers] == [("ur5", "kinova")]
+    assert result.events[-1].type == "place" and result.events[-1].robot == "kinova"
+    plain = dtamp.load_scene(SCENES / "paper" / "wall.yaml")
+    assert result.report.iterations < dtamp.solve(plain, problem=result.problem).report.iterations
+    result.save(tmp_path)
+    report = check_result(tmp_path)
+    assert report.ok, report.describe()
