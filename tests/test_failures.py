@@ -1,5 +1,6 @@
 """Honest failures: unsolvable scenes, interrupts, time limits."""
 
+import dataclasses
 import json
 import os
 import signal
@@ -51,6 +52,20 @@ def test_unsolvable_scene_fails_honestly(tmp_path):
     assert amounts == sorted(amounts, reverse=True)
     assert max(amounts) > data["solver"]["tolerance"]
     assert any("block" in v["subject"] for v in data["violations"])
+
+
+def test_failure_hints_suggest_the_step_model_for_collisions():
+    from dtamp._scene import SolverSettings
+    from dtamp.cli import failure_hints
+
+    default = SolverSettings()
+    stalled = failure_hints("violation_stalled", [("robot_collision", 0.02), ("position", 0.01)], default)
+    assert len(stalled) == 2 and "solver.step_model: collision_cubic" in stalled[1]
+    # Not when another family is the worst, when it is already on, or when the solve converged.
+    assert len(failure_hints("violation_stalled", [("position", 0.02), ("robot_collision", 0.01)], default)) == 1
+    on = dataclasses.replace(default, step_model="collision_cubic")
+    assert len(failure_hints("constraints_not_satisfied", [("robot_collision", 0.02)], on)) == 1
+    assert failure_hints("converged", [("robot_collision", 0.0)], default) == []
 
 
 def test_stall_rule():

@@ -536,7 +536,8 @@ class Problem:
         total, objective, violated, close = self._cost(
             x, np.asarray(penalty, dtype=np.float64), np.float64(near), self._data, self._shared
         )
-        self._last_cost = (x.copy(), violated, close, near, tuple(map(float, penalty)), float(total))
+        weights = (float(penalty[0]), float(penalty[1]))
+        self._last_cost = (x.copy(), violated, close, near, weights, float(total))
         return float(total), float(objective)
 
     def linearize_with_near_rows(

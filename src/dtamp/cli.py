@@ -14,6 +14,10 @@ import sys
 import threading
 import time
 from pathlib import Path
+from typing import TYPE_CHECKING
+
+if TYPE_CHECKING:
+    from dtamp._scene import SolverSettings
 
 EXIT_OK, EXIT_INFEASIBLE, EXIT_INPUT, EXIT_INTERRUPTED = 0, 1, 2, 130
 #: After Ctrl-C, how long an iterating solve gets to stop by itself.
@@ -34,6 +38,24 @@ _FAILURE_HINTS = {
     ),
     "max_iterations": "solver.max_iterations was reached; more iterations may converge.",
 }
+
+
+def failure_hints(status: str, worst: list[tuple[str, float]], solver: SolverSettings) -> list[str]:
+    """What to try after a failed solve: the status's hint, and the step model when collisions fail.
+
+    ``worst``: (family, largest violation) pairs, largest first.
+    """
+    hint = _FAILURE_HINTS.get(status)
+    if hint is None:
+        return []
+    hints = [hint]
+    collision_first = bool(worst) and "collision" in worst[0][0] and worst[0][1] > solver.violation_tolerance
+    if collision_first and solver.step_model == "gauss_newton":
+        hints.append(
+            "A collision family is the most violated: solver.step_model: collision_cubic gives the steps a "
+            "model that sees the obstacles (slower per iteration; docs/method.md, Step model)."
+        )
+    return hints
 
 
 def _error(message: str) -> int:
@@ -191,8 +213,7 @@ def _run_solve(
                 f"  {detail['family']:<16} {detail['subject']:<24} {when:<12}  violation {detail['amount']:.3g}",
                 file=sys.stderr,
             )
-        hint = _FAILURE_HINTS.get(result.report.status)
-        if hint:
+        for hint in failure_hints(result.report.status, worst, result.scene.solver):
             print(hint, file=sys.stderr)
     target = target_for(result.report.status)
     if target is not None:
