@@ -12,8 +12,9 @@ the problem with collisions on and off, compile, then time
 * ``solve_s``, ``iterations``, ``status``: a steady-state solve (after a
   first solve that compiles), and ``per_iteration_ms`` = solve_s / iterations.
 
-Run by hand, not in CI: ``python benchmarks/collisions.py [SCENE ...]``.
-Writes ``benchmarks/collisions.json``.
+Run by hand, not in CI: ``python benchmarks/collisions.py [SCENE ...] [--set KEY=VALUE ...]``.
+Writes ``benchmarks/collisions.json`` (only without ``--set``, which changes
+a scene field of every solve, e.g. ``--set solver.step_model=collision_cubic``).
 """
 
 from __future__ import annotations
@@ -28,13 +29,13 @@ ROOT = Path(__file__).resolve().parents[1]
 DEFAULT = ["scenes/paper/chain_5.yaml", "scenes/paper/wall.yaml", "scenes/paper/no_wall.yaml"]
 
 
-def measure(path: str, collisions: bool) -> dict:
+def measure(path: str, collisions: bool, overrides: list[str]) -> dict:
     import numpy as np
 
     import dtamp
     from dtamp._transcription import initial_guess
 
-    scene = dtamp.load_scene(ROOT / path)
+    scene = dtamp.load_scene(ROOT / path, overrides=overrides)
     if not collisions:
         from _common import without_collisions
 
@@ -78,11 +79,16 @@ def measure(path: str, collisions: bool) -> dict:
 
 
 def main() -> None:
-    scenes = sys.argv[1:] or DEFAULT
+    argv, overrides = sys.argv[1:], []
+    while "--set" in argv:
+        at = argv.index("--set")
+        overrides.append(argv[at + 1])
+        del argv[at : at + 2]
+    scenes = argv or DEFAULT
     rows = []
     for path in scenes:
         for collisions in (False, True):
-            row = measure(path, collisions)
+            row = measure(path, collisions, overrides)
             rows.append(row)
             print(
                 f"{path:32s} collisions {'on ' if collisions else 'off'} rows {row['rows']:6d} "
@@ -92,8 +98,9 @@ def main() -> None:
                 f"{row['status']}",
                 flush=True,
             )
-    out = {"machine": platform.platform(), "python": sys.version.split()[0], "rows": rows}
-    (ROOT / "benchmarks" / "collisions.json").write_text(json.dumps(out, indent=1))
+    if not overrides:
+        out = {"machine": platform.platform(), "python": sys.version.split()[0], "rows": rows}
+        (ROOT / "benchmarks" / "collisions.json").write_text(json.dumps(out, indent=1))
 
 
 if __name__ == "__main__":

@@ -29,7 +29,8 @@ _ARMIJO = 1e-4
 _MIN_FRACTION = 1e-4
 # A Newton step on the model this small (in every component) ends the inner loop.
 _INNER_STEP_TOLERANCE = 1e-9
-_INNER_DECREASE = float(__import__("os").environ.get("DTAMP_INNER", "1e-3"))
+# The inner loop also ends when the model can lose at most this part of what it lost.
+_INNER_DECREASE = 1e-3
 
 
 class _Rows:
