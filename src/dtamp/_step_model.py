@@ -5,15 +5,17 @@ a row that is satisfied at the iterate: its residual and Jacobian are zero
 there, so a step can cross an obstacle and the line search has to cut it
 back (docs/method.md, "Why the steps are short"). With
 ``solver.step_model: collision_cubic`` every collision row within
-``solver.near_distance`` of its bound, satisfied or not, enters the model as
-the cubic penalty of its linearization instead:
+``solver.near_distance`` of its bound, satisfied or not, and every violated
+inequality row enter the model as the cubic penalty of their linearization
+instead:
 
     Phi(d) = 1/2 d^T H' d + g'^T d + lambda/2 |d|^2 + 1/2 sum_k mu w_k max(0, -(c_k + a_k . d))^3
 
 with ``H', g'`` the solver's ``J^T J`` and ``J^T r`` less those rows'
 Gauss-Newton terms. ``Phi`` is convex; the step is its minimizer by a few
 Newton steps with backtracking, each a refactorization of the fixed pattern.
-With no near rows it is the Gauss-Newton step.
+With no such rows it is the Gauss-Newton step. The rows come from
+:meth:`dtamp._transcription.Problem.linearize_with_near_rows`.
 """
 
 from __future__ import annotations
