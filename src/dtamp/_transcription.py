@@ -18,7 +18,7 @@ import dataclasses
 import functools
 import time
 from collections.abc import Callable, Sequence
-from typing import Any, Literal
+from typing import Any, Literal, NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -166,6 +166,19 @@ class NearRows:
     #: Whether the rows' Gauss-Newton terms are in the linearization's
     #: J^T J and J^T r (families without an active set).
     in_hessian: bool
+
+
+class _CostPoint(NamedTuple):
+    """The last cost evaluation (:meth:`Problem.cost`)."""
+
+    x: np.ndarray
+    #: Per active-set family, its instances with a violated row (device arrays).
+    violated: tuple
+    #: Per active-set family, its instances with a row below ``near``.
+    close: tuple
+    near: float
+    penalty: tuple[float, float]
+    total: float
 
 
 @dataclasses.dataclass(frozen=True, eq=False)
@@ -319,7 +332,7 @@ class Problem:
             functools.partial(_linearize_impl, self._spec, size=self.size, nnz=self.hessian_nnz)
         )
         self._cost: Callable[..., Any] = jax.jit(functools.partial(_cost_impl, self._spec, self._tables))
-        self._near: Callable[..., Any] = jax.jit(functools.partial(_near_impl, self._spec, self._near_capacities))
+        self._near: Callable[..., Any] = jax.jit(functools.partial(_near_impl, self._spec, self._modelled))
         self._compiled = False
         self._near_compiled = False
         # The point of the last cost evaluation and the violated instances
@@ -327,7 +340,7 @@ class Problem:
         # that follows an accepted line-search step reuses them instead of
         # evaluating those families' values again. Also the instances with a
         # row within ``near`` of its bound, and the penalty and cost there.
-        self._last_cost: tuple[np.ndarray, tuple, tuple, float, tuple[float, float], float] | None = None
+        self._last_cost: _CostPoint | None = None
 
     # -- structure ---------------------------------------------------------
     def _analyse(self) -> None:
@@ -387,12 +400,13 @@ class Problem:
             )
         )
         self._rows_per_instance = {id(f): self._family_rows(f) for f in self.families}
-        self._near_capacities = tuple(_near_capacity(f) for f in self.families)
-        # Per family, where each instance's L x L Jacobian block goes in the
-        # J^T J data (``hessian_nnz`` for entries above the diagonal), for
-        # the host-side step model of the solver (:meth:`near_rows`).
-        self._block_targets = tuple(
-            np.repeat(target.reshape(f.instances // run, -1), run, axis=0)
+        # The families the solver's step model may take rows from.
+        self._modelled = tuple(f.kind == "inequality" for f in self.families)
+        # Per family and run of instances, where its L x L Jacobian block goes
+        # in the J^T J data (``hessian_nnz`` above the diagonal), for the
+        # step model's host-side blocks (:meth:`_near_rows`).
+        self._run_targets = tuple(
+            target.reshape(f.instances // run, -1)
             for f, run, target in zip(self.families, self._runs, targets, strict=True)
         )
         self._spec = tuple(
@@ -451,7 +465,7 @@ class Problem:
         Called by the solver before iterating, so that compilation and solving
         are timed apart. With the persistent cache (:mod:`dtamp._config`) a
         later process loads the kernels instead of compiling them.
-        ``near_rows``: also the kernel of :meth:`near_rows` (the step model).
+        ``near_rows``: also the kernels of :meth:`linearize_with_near_rows` (the step model).
         """
         start = time.perf_counter()
         if not self._compiled:
@@ -518,11 +532,11 @@ class Problem:
     def linearize(self, x: np.ndarray, penalty: tuple[float, float]) -> tuple[float, np.ndarray, np.ndarray, dict]:
         """Cost ||r||^2, gradient J^T r, lower triangle of J^T J (CSC pattern) and violations."""
         x = np.asarray(x, dtype=np.float64)
-        if self._last_cost is None or not np.array_equal(self._last_cost[0], x):
+        if self._last_cost is None or not np.array_equal(self._last_cost.x, x):
             self.cost(x, penalty)
         assert self._last_cost is not None
         cost, grad, hess, raw = self._linearize(
-            x, np.asarray(penalty, dtype=np.float64), self._data, self._scatter, self._last_cost[1]
+            x, np.asarray(penalty, dtype=np.float64), self._data, self._scatter, self._last_cost.violated
         )
         return float(cost), np.asarray(grad), np.asarray(hess), self._violations(raw)
 
@@ -537,7 +551,7 @@ class Problem:
             x, np.asarray(penalty, dtype=np.float64), np.float64(near), self._data, self._shared
         )
         weights = (float(penalty[0]), float(penalty[1]))
-        self._last_cost = (x.copy(), violated, close, near, weights, float(total))
+        self._last_cost = _CostPoint(x.copy(), violated, close, near, weights, float(total))
         return float(total), float(objective)
 
     def linearize_with_near_rows(
@@ -555,12 +569,12 @@ class Problem:
         """
         x = np.asarray(x, dtype=np.float64)
         last = self._last_cost
-        if last is None or not np.array_equal(last[0], x) or last[3] != near or last[4] != tuple(penalty):
+        if last is None or not np.array_equal(last.x, x) or last.near != near or last.penalty != tuple(penalty):
             self.cost(x, penalty, near)
         assert self._last_cost is not None
         # Device arrays like the cost's masks, which compile() passed too:
         # NumPy ones would make the kernel compile again (1.5 s).
-        no_violations = tuple(jnp.zeros_like(m) for m in self._last_cost[1])
+        no_violations = tuple(jnp.zeros_like(m) for m in self._last_cost.violated)
         _, grad, hess, raw = self._linearize(
             x, np.asarray(penalty, dtype=np.float64), self._data, self._scatter, no_violations
         )
@@ -570,15 +584,15 @@ class Problem:
             if not part.in_hessian and part.values.size:
                 worst = float(np.max(np.maximum(0.0, -part.values)))
                 violations[part.family] = max(violations.get(part.family, 0.0), worst)
-        return self._last_cost[5], np.asarray(grad), np.asarray(hess), violations, rows
+        return self._last_cost.total, np.asarray(grad), np.asarray(hess), violations, rows
 
     def _near_rows(self, x: np.ndarray) -> list[NearRows]:
         """Per inequality family, the instances with a modelled row at x (the last cost point)."""
-        assert self._last_cost is not None and np.array_equal(self._last_cost[0], x)
-        near = self._last_cost[3]
-        parts = self._near(x, self._data, self._last_cost[2])
+        assert self._last_cost is not None and np.array_equal(self._last_cost.x, x)
+        near = self._last_cost.near
+        parts = self._near(x, self._data, self._last_cost.close)
         out = []
-        positions = [k for k, capacity in enumerate(self._near_capacities) if capacity]
+        positions = [k for k, modelled in enumerate(self._modelled) if modelled]
         for k, (order, count, value, jac) in zip(positions, parts, strict=True):
             count = int(count)
             if count == 0:
@@ -596,7 +610,7 @@ class Problem:
                     values=value,
                     jacobian=np.asarray(jac)[:count].reshape(count, value.shape[1], -1),
                     indices=fam.indices[instances].astype(np.int64),
-                    targets=self._block_targets[k][instances].astype(np.int64),
+                    targets=self._run_targets[k][instances // self._runs[k]].astype(np.int64),
                     rows=rows,
                     in_hessian=not self._spec[k][3],
                 )
@@ -786,19 +800,12 @@ def _near_mask(value, near):
     return ~(value >= near) & (value != 0.0)
 
 
-def _near_capacity(family: ResidualFamily) -> int:
-    """Instances the step model may take from a family (0: none); all of a family without an active set."""
-    if family.kind != "inequality":
-        return 0
-    return family.instances
-
-
 #: The step model differentiates an active-set family's near instances this
 #: many chunks at most (one chunk, 1/8 of the family, when few are near).
 NEAR_CHUNKS = 8
 
 
-def _near_impl(spec, capacities, x, data, close):
+def _near_impl(spec, modelled, x, data, close):
     """Per inequality family: its near instances (first), their count, values and raw Jacobians.
 
     ``close``: the cost's near instances of every active-set family. Such a
@@ -808,9 +815,9 @@ def _near_impl(spec, capacities, x, data, close):
     """
     out = []
     masks = iter(close)
-    for (residual, _, mode, active, _, _), (idx, params, _), capacity in zip(spec, data, capacities, strict=True):
+    for (residual, _, mode, active, _, _), (idx, params, _), take in zip(spec, data, modelled, strict=True):
         mask = next(masks) if active else None
-        if not capacity:
+        if not take:
             continue
         if mask is None:
             # Small families: every instance; the host keeps the near rows.
