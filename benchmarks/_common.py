@@ -22,3 +22,13 @@ def without_collisions(scene: Scene) -> Scene:
             scene.solver, grasp_init=defaults.grasp_init, warmup_iterations=defaults.warmup_iterations
         ),
     )
+
+
+def pop_overrides(argv: list[str]) -> list[str]:
+    """Remove every ``--set KEY=VALUE`` pair from ``argv`` and return the values, in order."""
+    overrides = []
+    while "--set" in argv:
+        at = argv.index("--set")
+        overrides.append(argv[at + 1])
+        del argv[at : at + 2]
+    return overrides

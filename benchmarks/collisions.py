@@ -79,11 +79,10 @@ def measure(path: str, collisions: bool, overrides: list[str]) -> dict:
 
 
 def main() -> None:
-    argv, overrides = sys.argv[1:], []
-    while "--set" in argv:
-        at = argv.index("--set")
-        overrides.append(argv[at + 1])
-        del argv[at : at + 2]
+    from _common import pop_overrides
+
+    argv = sys.argv[1:]
+    overrides = pop_overrides(argv)
     scenes = argv or DEFAULT
     rows = []
     for path in scenes:

@@ -102,10 +102,9 @@ def va() -> tuple[int, int]:
 
 def main(argv: list[str]) -> None:
     parts = {"chains": chains, "va": va}
-    while "--set" in argv:
-        at = argv.index("--set")
-        OVERRIDES.append(argv[at + 1])
-        del argv[at : at + 2]
+    from _common import pop_overrides
+
+    OVERRIDES.extend(pop_overrides(argv))
     for part in argv or list(parts):
         if part not in parts:
             sys.exit(f"unknown part {part!r}: choose from {', '.join(parts)}")
