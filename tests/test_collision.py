@@ -302,6 +302,33 @@ def test_collision_linearization_matches_finite_differences():
     } <= seen
 
 
+def test_closed_form_geometry_jacobians_equal_autodiff():
+    """The robots' geometry Jacobians and the capsule pairs' gradients equal forward / reverse mode.
+
+    wall.yaml's Kinova has prismatic base joints and a box (the platform).
+    """
+    scene = dtamp.load_scene(REPO / "scenes" / "paper" / "wall.yaml")
+    builder = collision_terms._Builder(dtamp.build_problem(scene).context)
+    for i, robot in enumerate(scene.robots):
+        q, mount = jnp.asarray(rng.normal(size=robot.model.dof)), jnp.asarray(robot.mount.matrix())
+        geometry, jacobian = builder.robot_geometry_jacobian(i, q, mount)
+        np.testing.assert_allclose(geometry, builder.robot_geometry(i, q, mount), atol=1e-14)
+        reference = jax.jacfwd(lambda v, i=i, mount=mount: builder.robot_geometry(i, v, mount))(q)
+        np.testing.assert_allclose(jacobian, reference, atol=1e-12, err_msg=robot.name)
+    # Capsule pairs, with spheres (a == b) and parallel axes among them.
+    ends = rng.normal(scale=0.3, size=(300, 12))
+    ends[:40, 3:6] = ends[:40, 0:3]
+    ends[40:80, 9:12] = ends[40:80, 6:9] + ends[40:80, 3:6] - ends[40:80, 0:3]
+    radii = rng.uniform(0.01, 0.1, size=(300, 2))
+    value, gradient = collision_terms._cc_gradient(jnp.asarray(ends).T, jnp.asarray(radii).T)
+
+    def distance(v, c):
+        return jnp.atleast_1d(collision_terms._cc(v, c))
+
+    np.testing.assert_allclose(value, jax.vmap(distance)(ends, radii), atol=1e-14)
+    np.testing.assert_allclose(gradient, jax.vmap(jax.jacrev(distance))(ends, radii), atol=1e-12)
+
+
 def test_active_set_linearization_equals_the_full_one(monkeypatch):
     """Differentiating only violated collision instances gives the same cost, J^T r and J^T J.
 

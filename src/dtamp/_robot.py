@@ -223,6 +223,13 @@ class RobotModel:
         frames, axes, origins = self._chain(q, mount, jnp)
         return jnp.stack(axes), jnp.stack(origins), self._end_effector(frames[-1], jnp)
 
+    def body_and_joint_frames(
+        self, q: Float[Array, " n"], mount: Float[Array, "4 4"]
+    ) -> tuple[list[tuple[Any, Any]], Float[Array, "n 3"], Float[Array, "n 3"]]:
+        """:meth:`body_frames` with the world axis and origin of every joint (:meth:`joint_frames`)."""
+        frames, axes, origins = self._chain(q, mount, jnp)
+        return frames, jnp.stack(axes), jnp.stack(origins)
+
     def _chain(self, q: Any, mount: Any, xp: Any) -> tuple[list[tuple[Any, Any]], list[Any], list[Any]]:
         rot, pos = mount[:3, :3], mount[:3, 3]
         frames, axes, origins = [(rot, pos)], [], []

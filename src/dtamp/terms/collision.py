@@ -31,11 +31,14 @@ pairs closer than the margin in 95% of random configurations (a base standing
 on the floor) are structural and dropped.
 
 Jacobians are assembled by the chain rule rather than by differentiating the
-whole residual: forward-mode autodiff of each body's world geometry (capsule
-end points, box poses) over its own variables, times the gradient of each
-pair's distance with respect to the few geometry values it reads. That is
-one geometry Jacobian per instance instead of one pass through every pair
-per variable. Only the sample times with a violated pair are differentiated
+whole residual: the Jacobian of each body's world geometry (capsule end
+points, box poses) over its source's configuration (closed form for robots,
+:meth:`_Builder.robot_geometry_jacobian`; forward mode over the 6 pose values
+for objects), times the gradient of each pair's distance with respect to the
+few geometry values it reads (closed form for capsule pairs,
+:func:`_cc_gradient`; reverse mode for the others), then the Hermite weights
+to the node rows. That is one geometry Jacobian per instance instead of one
+pass through every pair per variable. Only the sample times with a violated pair are differentiated
 (``ACTIVE_FRACTION``; exact, since satisfied rows add nothing to the cubic
 penalty); the cost evaluation at the same point finds them. The values
 themselves (the line search's cost, the search for violated instances) go
@@ -70,6 +73,7 @@ from dtamp._collision import (
     capsule_halfspace_distance,
     point_box_distance_batch,
     point_segment_distance,
+    segment_closest_parameters,
 )
 from dtamp._collision_model import collision_model, point_box_distance_np
 from dtamp._robot import RobotModel, random_configurations
@@ -269,21 +273,42 @@ def _pair_values(pairs: _Pairs, geometry: jax.Array) -> jax.Array:
     return jnp.concatenate(out)
 
 
+def _cc_gradient(v: jax.Array, c: jax.Array) -> tuple[jax.Array, jax.Array]:
+    """Capsule-capsule distances [P, 1] and their gradients [P, 1, 12] in closed form.
+
+    ``v`` is [12, P] (a1, b1, a2, b2, components first), ``c`` [2, P] the
+    radii. At the closest parameters (s, t) the gradient with respect to the
+    end points is ``((1 - s) n, s n, -(1 - t) n, -t n)`` with ``n`` the unit
+    vector between the closest points: the envelope theorem that
+    :func:`dtamp._collision.capsule_capsule_distance` differentiates by, here
+    without a reverse pass (a few long element-wise operations).
+    """
+    a1, b1, a2, b2 = v[0:3], v[3:6], v[6:9], v[9:12]
+    s, t = segment_closest_parameters(a1, b1, a2, b2)
+    gap = a1 + s * (b1 - a1) - a2 - t * (b2 - a2)
+    length = jnp.sqrt(_dot(gap, gap) + 1e-18)
+    n = gap / length
+    grad = jnp.concatenate([(1.0 - s) * n, s * n, -(1.0 - t) * n, -t * n])  # [12, P]
+    return (length - c[0] - c[1])[:, None], grad.T[:, None, :]
+
+
 def _pair_linearization(pairs: _Pairs, geometry: jax.Array, geometry_jac: jax.Array) -> tuple[jax.Array, jax.Array]:
-    """Distances and their Jacobian with respect to the gathered variables.
+    """Distances and their Jacobian with respect to the columns of ``geometry_jac``.
 
     Each pair's gradient with respect to the few geometry values it reads is
-    chained with the rows of d geometry / d variables it gathers (a gather
+    chained with the rows of ``geometry_jac`` (d geometry / d configuration) it gathers (a gather
     and a small batched product; a scatter into a dense sensitivity matrix
     was several times slower on the CPU).
     """
     values, jacs = [], []
     for kernel, gather in pairs.gathers.items():
         fn = _KERNELS[kernel]
-
-        grad, value = jax.vmap(jax.jacrev(with_value(lambda v, c, fn=fn: jnp.atleast_1d(fn(v, c))), has_aux=True))(
-            geometry[gather], jnp.asarray(pairs.constants[kernel])
-        )
+        if kernel == "cc":
+            value, grad = _cc_gradient(geometry[gather].T, jnp.asarray(pairs.constants[kernel]).T)
+        else:
+            grad, value = jax.vmap(jax.jacrev(with_value(lambda v, c, fn=fn: jnp.atleast_1d(fn(v, c))), has_aux=True))(
+                geometry[gather], jnp.asarray(pairs.constants[kernel])
+            )
         jacs.append(jnp.einsum("cpg,cgv->cpv", grad, geometry_jac[gather]).reshape(-1, geometry_jac.shape[1]))
         values.append(value.reshape(-1))
     return jnp.concatenate(values), jnp.concatenate(jacs, axis=0)
@@ -407,27 +432,42 @@ class _FamilySpec:
         return jnp.where(self.pairs.switched, self.switch(local) * d, d)
 
     def linearize(self, local: jax.Array, p: dict) -> tuple[jax.Array, jax.Array]:
-        width = local.shape[0]
-        geometry, blocks = [], []
+        # The pairs are chained with the geometry's Jacobian over the sources'
+        # configurations (n joints or 6 pose values each), and only then
+        # through the Hermite weights to the 4 node rows of each: a quarter
+        # of the gathered Jacobian rows that a chain over the node rows reads.
+        geometry, blocks, moving = [], [], []
         for source in self.sources:
             lo, hi = source.local
             if hi > lo:
-                # Geometry Jacobian over the configuration (n or 6 tangents),
-                # then chained through the linear Hermite weights.
                 value, weights = self.source_value(source, local, p)
+                if source.kind == "robot":
+                    geom, jac = self.builder.robot_geometry_jacobian(source.index, value, p[source.param])
+                else:
 
-                def fn(v, source=source):
-                    return self.source_geometry(source, v, p)
+                    def fn(v, source=source):
+                        return self.source_geometry(source, v, p)
 
-                geom, jac = fn(value), jax.jacfwd(fn)(value)
-                local_jac = _hermite.chain_rows(weights, jac)
-                block = jnp.zeros((source.size, width)).at[:, lo:hi].set(local_jac)
+                    geom, jac = fn(value), jax.jacfwd(fn)(value)
+                moving.append((source, weights, jac.shape[1]))
             else:
-                geom = self.source_geometry(source, None, p)
-                block = jnp.zeros((source.size, width))
+                geom, jac = self.source_geometry(source, None, p), jnp.zeros((source.size, 0))
             geometry.append(geom)
-            blocks.append(block)
-        d, jac = _pair_linearization(self.pairs, jnp.concatenate(geometry), jnp.concatenate(blocks, axis=0))
+            blocks.append(jac)
+        columns = sum(b.shape[1] for b in blocks)
+        configuration_jac, offset = [], 0
+        for block in blocks:
+            width = block.shape[1]
+            configuration_jac.append(jnp.pad(block, ((0, 0), (offset, columns - offset - width))))
+            offset += width
+        d, pair_jac = _pair_linearization(
+            self.pairs, jnp.concatenate(geometry), jnp.concatenate(configuration_jac, axis=0)
+        )
+        jac, offset = jnp.zeros((d.shape[0], local.shape[0])), 0
+        for source, weights, width in moving:
+            lo, hi = source.local
+            jac = jac.at[:, lo:hi].set(_hermite.chain_rows(weights, pair_jac[:, offset : offset + width]))
+            offset += width
         d = d - self.margin
         if not self.switch_weights:
             return d, jac
@@ -522,6 +562,49 @@ class _Builder:
         box_rot = rot[bb] @ cm.box_rotation
         box_pos = jnp.einsum("kij,kj->ki", rot[bb], cm.box_center) + pos[bb]
         return jnp.concatenate([a.reshape(-1), e.reshape(-1), box_rot.reshape(-1), box_pos.reshape(-1)])
+
+    def robot_geometry_jacobian(self, i: int, value: jax.Array, mount: jax.Array) -> tuple[jax.Array, jax.Array]:
+        """:meth:`robot_geometry` and its [G, n] Jacobian with respect to the joints, in closed form.
+
+        Joint k moves every body after it (body b > k): a point p with column
+        ``a_k x (p - o_k)`` (revolute) or ``a_k`` (prismatic), a rotation R with
+        ``[a_k]_x R`` (revolute) or not at all (:mod:`dtamp.terms._kinematics`).
+        Measured cheaper than forward-mode autodiff through the chain.
+        """
+        cm, model = self.models[i], self.scene.robots[i].model
+        frames, axes, origins = model.body_and_joint_frames(value, mount)
+        rot = jnp.stack([r for r, _ in frames])
+        pos = jnp.stack([t for _, t in frames])
+        cb, bb = cm.capsule_body, cm.box_body
+        revolute = np.array([t != "prismatic" for t in model.joint_types])
+        joints = np.arange(model.dof)
+
+        def point_columns(points: jax.Array, bodies: np.ndarray) -> jax.Array:
+            # [K, 3] points on bodies [K] -> [K, 3, n]
+            turning = jnp.cross(axes[None, :, :], points[:, None, :] - origins[None, :, :])
+            columns = jnp.where(revolute[None, :, None], turning, axes[None, :, :])
+            moves = joints[None, :] < bodies[:, None]
+            return jnp.where(moves[:, :, None], columns, 0.0).transpose(0, 2, 1)
+
+        a = jnp.einsum("kij,kj->ki", rot[cb], cm.capsule_a) + pos[cb]
+        e = jnp.einsum("kij,kj->ki", rot[cb], cm.capsule_b) + pos[cb]
+        box_rot = rot[bb] @ cm.box_rotation
+        box_pos = jnp.einsum("kij,kj->ki", rot[bb], cm.box_center) + pos[bb]
+        # d(box_rot)/dq_k = [a_k]_x box_rot for revolute k before the box's body.
+        turned = jnp.cross(axes[None, :, None, :], jnp.swapaxes(box_rot, 1, 2)[:, None, :, :])  # [B, n, col, xyz]
+        turned = jnp.swapaxes(turned, 2, 3)  # [B, n, row, col]
+        moves = (joints[None, :] < bb[:, None]) & revolute[None, :]
+        rot_columns = jnp.where(moves[:, :, None, None], turned, 0.0).reshape(len(bb), model.dof, 9)
+        geometry = jnp.concatenate([a.reshape(-1), e.reshape(-1), box_rot.reshape(-1), box_pos.reshape(-1)])
+        jacobian = jnp.concatenate(
+            [
+                point_columns(a, cb).reshape(-1, model.dof),
+                point_columns(e, cb).reshape(-1, model.dof),
+                rot_columns.transpose(0, 2, 1).reshape(-1, model.dof),
+                point_columns(box_pos, bb).reshape(-1, model.dof),
+            ]
+        )
+        return geometry, jacobian
 
     def _table_robots(self, i: int) -> list[int]:
         return [k for k, key in enumerate(self._model_keys) if key == self._model_keys[i]]
