@@ -79,6 +79,7 @@ from dtamp._collision_model import collision_model, point_box_distance_np
 from dtamp._robot import RobotModel, random_configurations
 from dtamp._rotations import rotvec_to_matrix
 from dtamp._transcription import ResidualFamily, SharedTable, TranscriptionContext, register_term
+from dtamp.terms import _kinematics
 from dtamp.terms._common import with_value
 
 Prim = tuple[str, int]
@@ -552,16 +553,18 @@ class _Builder:
     # -- robot geometry, shared by the families --------------------------
     def robot_geometry(self, i: int, value: jax.Array, mount: jax.Array) -> jax.Array:
         """Flat world geometry (capsule ends, box poses) of robot ``i`` at joints ``value``."""
+        a, e, box_rot, box_pos = self._primitives(i, self.scene.robots[i].model.body_frames(value, mount))
+        return jnp.concatenate([a.reshape(-1), e.reshape(-1), box_rot.reshape(-1), box_pos.reshape(-1)])
+
+    def _primitives(self, i: int, frames: list) -> tuple[jax.Array, jax.Array, jax.Array, jax.Array]:
+        """Robot ``i``'s capsule ends [C, 3] (twice), box rotations [B, 3, 3] and centres [B, 3] from body frames."""
         cm = self.models[i]
-        frames = self.scene.robots[i].model.body_frames(value, mount)
         rot = jnp.stack([r for r, _ in frames])
         pos = jnp.stack([t for _, t in frames])
         cb, bb = cm.capsule_body, cm.box_body
         a = jnp.einsum("kij,kj->ki", rot[cb], cm.capsule_a) + pos[cb]
         e = jnp.einsum("kij,kj->ki", rot[cb], cm.capsule_b) + pos[cb]
-        box_rot = rot[bb] @ cm.box_rotation
-        box_pos = jnp.einsum("kij,kj->ki", rot[bb], cm.box_center) + pos[bb]
-        return jnp.concatenate([a.reshape(-1), e.reshape(-1), box_rot.reshape(-1), box_pos.reshape(-1)])
+        return a, e, rot[bb] @ cm.box_rotation, jnp.einsum("kij,kj->ki", rot[bb], cm.box_center) + pos[bb]
 
     def robot_geometry_jacobian(self, i: int, value: jax.Array, mount: jax.Array) -> tuple[jax.Array, jax.Array]:
         """:meth:`robot_geometry` and its [G, n] Jacobian with respect to the joints, in closed form.
@@ -573,10 +576,9 @@ class _Builder:
         """
         cm, model = self.models[i], self.scene.robots[i].model
         frames, axes, origins = model.body_and_joint_frames(value, mount)
-        rot = jnp.stack([r for r, _ in frames])
-        pos = jnp.stack([t for _, t in frames])
+        a, e, box_rot, box_pos = self._primitives(i, frames)
         cb, bb = cm.capsule_body, cm.box_body
-        revolute = np.array([t != "prismatic" for t in model.joint_types])
+        revolute = _kinematics.revolute_mask(model)
         joints = np.arange(model.dof)
 
         def point_columns(points: jax.Array, bodies: np.ndarray) -> jax.Array:
@@ -586,10 +588,6 @@ class _Builder:
             moves = joints[None, :] < bodies[:, None]
             return jnp.where(moves[:, :, None], columns, 0.0).transpose(0, 2, 1)
 
-        a = jnp.einsum("kij,kj->ki", rot[cb], cm.capsule_a) + pos[cb]
-        e = jnp.einsum("kij,kj->ki", rot[cb], cm.capsule_b) + pos[cb]
-        box_rot = rot[bb] @ cm.box_rotation
-        box_pos = jnp.einsum("kij,kj->ki", rot[bb], cm.box_center) + pos[bb]
         # d(box_rot)/dq_k = [a_k]_x box_rot for revolute k before the box's body.
         turned = jnp.cross(axes[None, :, None, :], jnp.swapaxes(box_rot, 1, 2)[:, None, :, :])  # [B, n, col, xyz]
         turned = jnp.swapaxes(turned, 2, 3)  # [B, n, row, col]
