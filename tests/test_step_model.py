@@ -60,8 +60,8 @@ def test_leaving_the_active_set_families_out_is_exact(wall_after_warmup):
         rows = _Rows(part, mu[1])
         v = rows.violation(np.zeros(problem.size))
         left_out += int((v > 0).sum())
-        grad += rows.gradient(-1.5 * rows.weights * v**2, problem.size)
-        block = rows.hessian(2.25 * rows.weights * v, problem.hessian_nnz)
+        grad += rows.gradient(-1.5 * rows.weight * v**2, problem.size)
+        block = rows.hessian(2.25 * rows.weight * v, problem.hessian_nnz)
         if block is not None:
             hess += block
     assert left_out > 0, "some robot collision rows are violated after the warm-up"

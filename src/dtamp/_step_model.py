@@ -36,7 +36,7 @@ _INNER_DECREASE = 1e-3
 
 
 class _Rows:
-    """One family's modelled rows, flattened: value, Jacobian, variables, block targets, mu w."""
+    """One family's modelled rows, flattened: value, Jacobian, variables, block targets; mu w for all."""
 
     def __init__(self, near: NearRows, mu: float):
         instance, row = np.nonzero(near.rows)
@@ -44,7 +44,7 @@ class _Rows:
         self.jacobian = near.jacobian[instance, row]
         self.indices = near.indices[instance]
         self.targets = near.targets[instance]
-        self.weights = np.full(self.values.size, near.weight * mu)
+        self.weight = near.weight * mu
         self.in_hessian = near.in_hessian
 
     def violation(self, step: np.ndarray) -> np.ndarray:
@@ -99,11 +99,11 @@ class CollisionCubicModel:
             if not rows.in_hessian:
                 continue
             # Their Gauss-Newton terms (residual mu^0.5 w^0.5 v^1.5) leave the model.
-            v = rows.violation(np.zeros(self.size))
-            block = rows.hessian(2.25 * rows.weights * v, self.nnz)
+            v = np.maximum(0.0, -rows.values)
+            block = rows.hessian(2.25 * rows.weight * v, self.nnz)
             if block is not None:
                 data -= block
-            gradient -= rows.gradient(-1.5 * rows.weights * v**2, self.size)
+            gradient -= rows.gradient(-1.5 * rows.weight * v**2, self.size)
         lower = sp.csc_matrix((data, self.rows, self.indptr), shape=(self.size, self.size))
         diagonal = data[self.diagonal]
 
@@ -112,7 +112,7 @@ class CollisionCubicModel:
 
         def model(d: np.ndarray) -> float:
             value = 0.5 * d @ quadratic(d) + gradient @ d
-            return float(value + 0.5 * sum(np.sum(r.weights * r.violation(d) ** 3) for r in families))
+            return float(value + 0.5 * sum(np.sum(r.weight * r.violation(d) ** 3) for r in families))
 
         d = np.zeros(self.size)
         current = model(d)
@@ -123,8 +123,8 @@ class CollisionCubicModel:
             matrix[self.diagonal] += damping
             for rows in families:
                 v = rows.violation(d)
-                g -= rows.gradient(1.5 * rows.weights * v**2, self.size)
-                block = rows.hessian(3.0 * rows.weights * v, self.nnz)
+                g -= rows.gradient(1.5 * rows.weight * v**2, self.size)
+                block = rows.hessian(3.0 * rows.weight * v, self.nnz)
                 if block is not None:
                     matrix += block
             newton = -solve(matrix, g)

@@ -61,6 +61,7 @@ from typing import Any
 
 import jax
 import jax.numpy as jnp
+import jax.scipy.linalg
 import numpy as np
 
 from dtamp import _hermite
@@ -455,15 +456,7 @@ class _FamilySpec:
                 geom, jac = self.source_geometry(source, None, p), jnp.zeros((source.size, 0))
             geometry.append(geom)
             blocks.append(jac)
-        columns = sum(b.shape[1] for b in blocks)
-        configuration_jac, offset = [], 0
-        for block in blocks:
-            width = block.shape[1]
-            configuration_jac.append(jnp.pad(block, ((0, 0), (offset, columns - offset - width))))
-            offset += width
-        d, pair_jac = _pair_linearization(
-            self.pairs, jnp.concatenate(geometry), jnp.concatenate(configuration_jac, axis=0)
-        )
+        d, pair_jac = _pair_linearization(self.pairs, jnp.concatenate(geometry), jax.scipy.linalg.block_diag(*blocks))
         jac, offset = jnp.zeros((d.shape[0], local.shape[0])), 0
         for source, weights, width in moving:
             lo, hi = source.local
