@@ -15,7 +15,6 @@ per instance and scattered into a sparsity pattern computed once.
 from __future__ import annotations
 
 import dataclasses
-import functools
 import time
 from collections.abc import Callable, Sequence
 from typing import Any, Literal, NamedTuple
@@ -26,6 +25,7 @@ import numpy as np
 
 from dtamp import _kernel_cache
 from dtamp._geometry import RESTING_ORIENTATIONS, resting_index, surface_height_params
+from dtamp._packed import PackedTree
 from dtamp._robot import RobotModel
 from dtamp._rotations import matrix_to_rotvec_np
 from dtamp._scene import Scene
@@ -328,11 +328,25 @@ class Problem:
         self.families = tuple(f for f in families if f.instances > 0)
         self.size = self.layout.size
         self._analyse()
-        self._linearize: Callable[..., Any] = jax.jit(
-            functools.partial(_linearize_impl, self._spec, size=self.size, nnz=self.hessian_nnz)
-        )
-        self._cost: Callable[..., Any] = jax.jit(functools.partial(_cost_impl, self._spec, self._tables))
-        self._near: Callable[..., Any] = jax.jit(functools.partial(_near_impl, self._spec, self._modelled))
+        # The kernels take the constant arrays packed (_packed.py): one buffer per dtype.
+        packed = PackedTree((self._data, self._scatter, self._shared))
+        self._buffers = packed.buffers
+        spec, tables, modelled, size, nnz = self._spec, self._tables, self._modelled, self.size, self.hessian_nnz
+
+        def linearize_kernel(x, penalty, buffers, violated):
+            data, scatter, _ = packed.unpack(buffers)
+            return _linearize_impl(spec, x, penalty, data, scatter, violated, size, nnz)
+
+        def cost_kernel(x, penalty, near, buffers):
+            data, _, shared = packed.unpack(buffers)
+            return _cost_impl(spec, tables, x, penalty, near, data, shared)
+
+        def near_kernel(x, buffers, close):
+            return _near_impl(spec, modelled, x, packed.unpack(buffers)[0], close)
+
+        self._linearize: Callable[..., Any] = jax.jit(linearize_kernel)
+        self._cost: Callable[..., Any] = jax.jit(cost_kernel)
+        self._near: Callable[..., Any] = jax.jit(near_kernel)
         self._compiled = False
         self._near_compiled = False
         # The point of the last cost evaluation and the violated instances
@@ -482,8 +496,8 @@ class Problem:
         loaded = _kernel_cache.load_or_export(
             self._kernel_key(),
             {
-                "linearize": (self._linearize, (x, penalty, self._data, self._scatter, violated)),
-                "cost": (self._cost, (x, penalty, jnp.zeros(()), self._data, self._shared)),
+                "linearize": (self._linearize, (x, penalty, self._buffers, violated)),
+                "cost": (self._cost, (x, penalty, jnp.zeros(()), self._buffers)),
             },
         )
         if loaded is not None:
@@ -535,10 +549,17 @@ class Problem:
         if self._last_cost is None or not np.array_equal(self._last_cost.x, x):
             self.cost(x, penalty)
         assert self._last_cost is not None
-        cost, grad, hess, raw = self._linearize(
-            x, np.asarray(penalty, dtype=np.float64), self._data, self._scatter, self._last_cost.violated
-        )
-        return float(cost), np.asarray(grad), np.asarray(hess), self._violations(raw)
+        packed = self._linearize(x, np.asarray(penalty, dtype=np.float64), self._buffers, self._last_cost.violated)
+        cost, raw, grad, hess = self._unpack(packed)
+        return cost, grad, hess, self._violations(raw)
+
+    def _unpack(self, packed: jax.Array) -> tuple[float, np.ndarray, np.ndarray, np.ndarray]:
+        """The linearization kernel's vector as cost, per-family violations, J^T r and J^T J data."""
+        values = np.asarray(packed)
+        count = len(self.families)
+        raw = values[1 : 1 + count]
+        grad = values[1 + count : 1 + count + self.size]
+        return float(values[0]), raw, grad, values[1 + count + self.size :]
 
     def cost(self, x: np.ndarray, penalty: tuple[float, float], near: float = 0.0) -> tuple[float, float]:
         """(total cost, objective part) at x.
@@ -547,12 +568,11 @@ class Problem:
         below ``near``, for :meth:`linearize_with_near_rows` at this point.
         """
         x = np.asarray(x, dtype=np.float64)
-        total, objective, violated, close = self._cost(
-            x, np.asarray(penalty, dtype=np.float64), np.float64(near), self._data, self._shared
-        )
+        costs, violated, close = self._cost(x, np.asarray(penalty, dtype=np.float64), np.float64(near), self._buffers)
+        total, objective = (float(c) for c in np.asarray(costs))
         weights = (float(penalty[0]), float(penalty[1]))
-        self._last_cost = _CostPoint(x.copy(), violated, close, near, weights, float(total))
-        return float(total), float(objective)
+        self._last_cost = _CostPoint(x.copy(), violated, close, near, weights, total)
+        return total, objective
 
     def linearize_with_near_rows(
         self, x: np.ndarray, penalty: tuple[float, float], near: float
@@ -575,8 +595,8 @@ class Problem:
         # Device arrays like the cost's masks, which compile() passed too:
         # NumPy ones would make the kernel compile again (1.5 s).
         no_violations = tuple(jnp.zeros_like(m) for m in self._last_cost.violated)
-        _, grad, hess, raw = self._linearize(
-            x, np.asarray(penalty, dtype=np.float64), self._data, self._scatter, no_violations
+        _, raw, grad, hess = self._unpack(
+            self._linearize(x, np.asarray(penalty, dtype=np.float64), self._buffers, no_violations)
         )
         violations = self._violations(raw)
         rows = self._near_rows(x)
@@ -590,7 +610,7 @@ class Problem:
         """Per inequality family, the instances with a modelled row at x (the last cost point)."""
         assert self._last_cost is not None and np.array_equal(self._last_cost.x, x)
         near = self._last_cost.near
-        parts = self._near(x, self._data, self._last_cost.close)
+        parts = self._near(x, self._buffers, self._last_cost.close)
         out = []
         positions = [k for k, modelled in enumerate(self._modelled) if modelled]
         for k, (order, count, value, jac) in zip(positions, parts, strict=True):
@@ -617,7 +637,7 @@ class Problem:
             )
         return out
 
-    def _violations(self, raw: tuple) -> dict[str, float]:
+    def _violations(self, raw: np.ndarray) -> dict[str, float]:
         result: dict[str, float] = {}
         for fam, value in zip(self.families, raw, strict=True):
             if fam.kind == "objective":
@@ -756,7 +776,8 @@ def _linearize_impl(spec, x, penalty, data, scatter, violated, size, nnz):
             raw.append(jnp.max(jnp.maximum(0.0, -value)))
         else:
             raw.append(jnp.zeros(()))
-    return cost, grad, hess, tuple(raw)
+    # One vector, one transfer to the host: cost, per-family violations, J^T r, J^T J.
+    return jnp.concatenate([cost[None], jnp.stack(raw), grad, hess])
 
 
 def _cost_impl(spec, tables, x, penalty, near, data, shared):
@@ -786,7 +807,8 @@ def _cost_impl(spec, tables, x, penalty, near, data, shared):
         else:
             part = weight * penalty[1] * jnp.sum(jnp.maximum(0.0, -value) ** 3)
         total = total + part
-    return total, objective, tuple(violated), tuple(close)
+    # Cost and objective in one array: one transfer to the host.
+    return jnp.stack([total, objective]), tuple(violated), tuple(close)
 
 
 def _near_mask(value, near):
