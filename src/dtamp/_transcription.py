@@ -172,10 +172,9 @@ class _CostPoint(NamedTuple):
     """The last cost evaluation (:meth:`Problem.cost`)."""
 
     x: np.ndarray
-    #: Per active-set family, its instances with a violated row (device arrays).
-    violated: tuple
-    #: Per active-set family, its instances with a row below ``near``.
-    close: tuple
+    #: [2, instances of the active-set families, concatenated] (device array):
+    #: row 0 the instances with a violated row, row 1 those with a row below ``near``.
+    masks: Any
     near: float
     penalty: tuple[float, float]
     total: float
@@ -331,18 +330,23 @@ class Problem:
         # The kernels take the constant arrays packed (_packed.py): one buffer per dtype.
         packed = PackedTree((self._data, self._scatter, self._shared))
         self._buffers = packed.buffers
+        # No instance violated: the active-set families left out of the
+        # linearization (the step model's). A device array like the cost's
+        # masks: a NumPy one would make the kernel compile again (1.5 s).
+        active_instances = sum(f.instances for f, s in zip(self.families, self._spec, strict=True) if s[3])
+        self._no_masks = jax.device_put(np.zeros((2, active_instances), dtype=bool))
         spec, tables, modelled, size, nnz = self._spec, self._tables, self._modelled, self.size, self.hessian_nnz
 
-        def linearize_kernel(x, penalty, buffers, violated):
+        def linearize_kernel(x, penalty, buffers, masks):
             data, scatter, _ = packed.unpack(buffers)
-            return _linearize_impl(spec, x, penalty, data, scatter, violated, size, nnz)
+            return _linearize_impl(spec, x, penalty, data, scatter, masks[0], size, nnz)
 
         def cost_kernel(x, penalty, near, buffers):
             data, _, shared = packed.unpack(buffers)
             return _cost_impl(spec, tables, x, penalty, near, data, shared)
 
-        def near_kernel(x, buffers, close):
-            return _near_impl(spec, modelled, x, packed.unpack(buffers)[0], close)
+        def near_kernel(x, buffers, masks):
+            return _near_impl(spec, modelled, x, packed.unpack(buffers)[0], masks[1])
 
         self._linearize: Callable[..., Any] = jax.jit(linearize_kernel)
         self._cost: Callable[..., Any] = jax.jit(cost_kernel)
@@ -491,12 +495,10 @@ class Problem:
 
     def _compile_kernels(self) -> None:
         x, penalty = jnp.zeros(self.size), jnp.ones(2)
-        families = zip(self.families, self._spec, strict=True)
-        violated = tuple(np.zeros(f.instances, dtype=bool) for f, spec in families if spec[3])
         loaded = _kernel_cache.load_or_export(
             self._kernel_key(),
             {
-                "linearize": (self._linearize, (x, penalty, self._buffers, violated)),
+                "linearize": (self._linearize, (x, penalty, self._buffers, self._no_masks)),
                 "cost": (self._cost, (x, penalty, jnp.zeros(()), self._buffers)),
             },
         )
@@ -549,7 +551,7 @@ class Problem:
         if self._last_cost is None or not np.array_equal(self._last_cost.x, x):
             self.cost(x, penalty)
         assert self._last_cost is not None
-        packed = self._linearize(x, np.asarray(penalty, dtype=np.float64), self._buffers, self._last_cost.violated)
+        packed = self._linearize(x, np.asarray(penalty, dtype=np.float64), self._buffers, self._last_cost.masks)
         cost, raw, grad, hess = self._unpack(packed)
         return cost, grad, hess, self._violations(raw)
 
@@ -568,10 +570,10 @@ class Problem:
         below ``near``, for :meth:`linearize_with_near_rows` at this point.
         """
         x = np.asarray(x, dtype=np.float64)
-        costs, violated, close = self._cost(x, np.asarray(penalty, dtype=np.float64), np.float64(near), self._buffers)
+        costs, masks = self._cost(x, np.asarray(penalty, dtype=np.float64), np.float64(near), self._buffers)
         total, objective = (float(c) for c in np.asarray(costs))
         weights = (float(penalty[0]), float(penalty[1]))
-        self._last_cost = _CostPoint(x.copy(), violated, close, near, weights, total)
+        self._last_cost = _CostPoint(x.copy(), masks, near, weights, total)
         return total, objective
 
     def linearize_with_near_rows(
@@ -592,11 +594,8 @@ class Problem:
         if last is None or not np.array_equal(last.x, x) or last.near != near or last.penalty != tuple(penalty):
             self.cost(x, penalty, near)
         assert self._last_cost is not None
-        # Device arrays like the cost's masks, which compile() passed too:
-        # NumPy ones would make the kernel compile again (1.5 s).
-        no_violations = tuple(jnp.zeros_like(m) for m in self._last_cost.violated)
         _, raw, grad, hess = self._unpack(
-            self._linearize(x, np.asarray(penalty, dtype=np.float64), self._buffers, no_violations)
+            self._linearize(x, np.asarray(penalty, dtype=np.float64), self._buffers, self._no_masks)
         )
         violations = self._violations(raw)
         rows = self._near_rows(x)
@@ -610,7 +609,7 @@ class Problem:
         """Per inequality family, the instances with a modelled row at x (the last cost point)."""
         assert self._last_cost is not None and np.array_equal(self._last_cost.x, x)
         near = self._last_cost.near
-        parts = self._near(x, self._buffers, self._last_cost.close)
+        parts = self._near(x, self._buffers, self._last_cost.masks)
         out = []
         positions = [k for k, modelled in enumerate(self._modelled) if modelled]
         for k, (order, count, value, jac) in zip(positions, parts, strict=True):
@@ -755,7 +754,7 @@ def _linearize_impl(spec, x, penalty, data, scatter, violated, size, nnz):
     grad = jnp.zeros(size)
     hess = jnp.zeros(nnz)
     raw = []
-    masks = iter(violated)
+    masks = _family_masks(violated, spec, data)
     for (residual, kind, mode, capacity, run, _), (idx, params, weight), (run_idx, target) in zip(
         spec, data, scatter, strict=True
     ):
@@ -808,7 +807,18 @@ def _cost_impl(spec, tables, x, penalty, near, data, shared):
             part = weight * penalty[1] * jnp.sum(jnp.maximum(0.0, -value) ** 3)
         total = total + part
     # Cost and objective in one array: one transfer to the host.
-    return jnp.stack([total, objective]), tuple(violated), tuple(close)
+    masks = jnp.stack([jnp.concatenate(violated), jnp.concatenate(close)]) if violated else jnp.zeros((2, 0), bool)
+    return jnp.stack([total, objective]), masks
+
+
+def _family_masks(flat, spec, data):
+    """Per active-set family, in order, its part of the concatenated instance mask ``flat``."""
+    parts, offset = [], 0
+    for (_, _, _, capacity, _, _), (idx, _, _) in zip(spec, data, strict=True):
+        if capacity:
+            parts.append(flat[offset : offset + idx.shape[0]])
+            offset += idx.shape[0]
+    return iter(parts)
 
 
 def _near_mask(value, near):
@@ -836,7 +846,7 @@ def _near_impl(spec, modelled, x, data, close):
     host keeps their modelled rows).
     """
     out = []
-    masks = iter(close)
+    masks = _family_masks(close, spec, data)
     for (residual, _, mode, active, _, _), (idx, params, _), take in zip(spec, data, modelled, strict=True):
         mask = next(masks) if active else None
         if not take:
