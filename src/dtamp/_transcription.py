@@ -396,26 +396,17 @@ class Problem:
             target = np.full(lower.size, self.hessian_nnz, dtype=np.int32)
             target[lower] = inverse[off : off + int(lower.sum())]
             targets.append(target)
-        # jax.device_put, not jnp.asarray: the latter runs (and, through the
-        # persistent cache, loads) a small executable per shape, 0.3 s in all
-        # for chain_5.
-        self._scatter = jax.device_put(
-            tuple(
-                (f.indices[::run].astype(np.int32), target.reshape(f.instances // run, -1))
-                for f, run, target in zip(self.families, self._runs, targets, strict=True)
-            )
+        # Host (NumPy) arrays: the kernels read them packed into device
+        # buffers (``PackedTree`` in ``__init__``), the only transfer.
+        self._scatter = tuple(
+            (f.indices[::run].astype(np.int32), target.reshape(f.instances // run, -1))
+            for f, run, target in zip(self.families, self._runs, targets, strict=True)
         )
-        self._data = jax.device_put(
-            tuple(
-                # The weight travels as an argument, not a baked constant, so a
-                # solve with other objective weights reuses the compiled kernels.
-                (
-                    f.indices.astype(np.int32),
-                    jax.tree_util.tree_map(np.asarray, f.params),
-                    np.float64(f.weight),
-                )
-                for f in self.families
-            )
+        self._data = tuple(
+            # The weight travels as an argument, not a baked constant, so a
+            # solve with other objective weights reuses the compiled kernels.
+            (f.indices.astype(np.int32), jax.tree_util.tree_map(np.asarray, f.params), np.float64(f.weight))
+            for f in self.families
         )
         self._rows_per_instance = {id(f): self._family_rows(f) for f in self.families}
         # The families the solver's step model may take rows from.
@@ -449,14 +440,12 @@ class Problem:
             tuple(tables[k].function for k in order),
             tuple(tuple(order.index(t.key) for t, _ in f.shared) for f in self.families),
         )
-        self._shared = jax.device_put(
-            (
-                tuple(
-                    (tables[k].indices.astype(np.int32), jax.tree_util.tree_map(np.asarray, tables[k].params))
-                    for k in order
-                ),
-                tuple(tuple(rows.astype(np.int32) for _, rows in f.shared) for f in self.families),
-            )
+        self._shared = (
+            tuple(
+                (tables[k].indices.astype(np.int32), jax.tree_util.tree_map(np.asarray, tables[k].params))
+                for k in order
+            ),
+            tuple(tuple(rows.astype(np.int32) for _, rows in f.shared) for f in self.families),
         )
         self._table_shapes = [(k, tables[k].indices.shape) for k in order]
 
@@ -552,10 +541,10 @@ class Problem:
             self.cost(x, penalty)
         assert self._last_cost is not None
         packed = self._linearize(x, np.asarray(penalty, dtype=np.float64), self._buffers, self._last_cost.masks)
-        cost, raw, grad, hess = self._unpack(packed)
+        cost, raw, grad, hess = self._split_linearization(packed)
         return cost, grad, hess, self._violations(raw)
 
-    def _unpack(self, packed: jax.Array) -> tuple[float, np.ndarray, np.ndarray, np.ndarray]:
+    def _split_linearization(self, packed: jax.Array) -> tuple[float, np.ndarray, np.ndarray, np.ndarray]:
         """The linearization kernel's vector as cost, per-family violations, J^T r and J^T J data."""
         values = np.asarray(packed)
         count = len(self.families)
@@ -594,7 +583,7 @@ class Problem:
         if last is None or not np.array_equal(last.x, x) or last.near != near or last.penalty != tuple(penalty):
             self.cost(x, penalty, near)
         assert self._last_cost is not None
-        _, raw, grad, hess = self._unpack(
+        _, raw, grad, hess = self._split_linearization(
             self._linearize(x, np.asarray(penalty, dtype=np.float64), self._buffers, self._no_masks)
         )
         violations = self._violations(raw)
@@ -806,8 +795,8 @@ def _cost_impl(spec, tables, x, penalty, near, data, shared):
         else:
             part = weight * penalty[1] * jnp.sum(jnp.maximum(0.0, -value) ** 3)
         total = total + part
-    # Cost and objective in one array: one transfer to the host.
     masks = jnp.stack([jnp.concatenate(violated), jnp.concatenate(close)]) if violated else jnp.zeros((2, 0), bool)
+    # Cost and objective in one array: one transfer to the host.
     return jnp.stack([total, objective]), masks
 
 
