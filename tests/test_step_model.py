@@ -57,13 +57,11 @@ def test_leaving_the_active_set_families_out_is_exact(wall_after_warmup):
     for part in near:
         if part.in_hessian:
             continue
-        rows = _Rows(part, mu[1])
+        rows = _Rows([part], mu[1], problem.size, problem.hessian_nnz)
         v = rows.violation(np.zeros(problem.size))
         left_out += int((v > 0).sum())
-        grad += rows.gradient(-1.5 * rows.weight * v**2, problem.size)
-        block = rows.hessian(2.25 * rows.weight * v, problem.hessian_nnz)
-        if block is not None:
-            hess += block
+        grad += rows.gradient(-1.5 * rows.weight * v**2)
+        hess += rows.hessian(2.25 * rows.weight * v)
     assert left_out > 0, "some robot collision rows are violated after the warm-up"
     np.testing.assert_allclose(grad, plain_grad, rtol=1e-9, atol=1e-9 * np.abs(plain_grad).max())
     np.testing.assert_allclose(hess, plain_hess, rtol=1e-9, atol=1e-9 * np.abs(plain_hess).max())

@@ -20,6 +20,7 @@ With no such rows it is the Gauss-Newton step. The rows come from
 
 from __future__ import annotations
 
+import functools
 from collections.abc import Callable, Sequence
 
 import numpy as np
@@ -35,37 +36,71 @@ _INNER_STEP_TOLERANCE = 1e-9
 _INNER_DECREASE = 1e-3
 
 
-class _Rows:
-    """One family's modelled rows, flattened: value, Jacobian, variables, block targets; mu w for all."""
+@functools.lru_cache(maxsize=64)
+def _lower_pairs(size: int) -> tuple[np.ndarray, np.ndarray]:
+    """The pairs (i, j), i >= j, of a block of ``size`` variables."""
+    return np.tril_indices(size)
 
-    def __init__(self, near: NearRows, mu: float):
-        instance, row = np.nonzero(near.rows)
-        self.values = near.values[instance, row]
-        self.jacobian = near.jacobian[instance, row]
-        self.indices = near.indices[instance]
-        self.targets = near.targets[instance]
-        self.weight = near.weight * mu
-        self.in_hessian = near.in_hessian
+
+class _Rows:
+    """The modelled rows of every family, as one set of sparse matrices.
+
+    Built once per step from the rows' values ``c_k``, weights ``mu w_k`` and
+    Jacobians ``a_k``: ``A`` (``[rows, variables]``, for ``c + A d``), its
+    transpose (for gradients) and ``B`` (``[nnz, rows]``), whose column ``k``
+    is the lower triangle of ``a_k a_k^T`` in the pattern's data order, so
+    that ``sum_k coefficient_k a_k a_k^T`` is the product ``B @ coefficient``.
+    All three are assembled from their parts without sorting, and every
+    evaluation of the model is then a few sparse products, not a pass over
+    every family (wall.yaml: 37 -> 12 ms per step after the warm-up).
+    """
+
+    def __init__(self, near: Sequence[NearRows], mu: float, size: int, nnz: int):
+        # Each list starts with an empty part, so that no rows concatenate too.
+        values, weights, in_hessian = [np.zeros(0)], [np.zeros(0)], [np.zeros(0, dtype=bool)]
+        jacobians, columns, row_lengths = [np.zeros(0)], [np.zeros(0, dtype=np.int64)], [np.zeros(0, dtype=np.int64)]
+        products, targets, block_lengths = [np.zeros(0)], [np.zeros(0, dtype=np.int64)], [np.zeros(0, dtype=np.int64)]
+        for part in near:
+            instance, row = np.nonzero(part.rows)
+            count, local = instance.size, part.indices.shape[1]
+            jacobian = part.jacobian[instance, row]  # [k, L]
+            values.append(part.values[instance, row])
+            weights.append(np.full(count, part.weight * mu))
+            in_hessian.append(np.full(count, part.in_hessian))
+            jacobians.append(jacobian.reshape(-1))
+            columns.append(part.indices[instance].reshape(-1))
+            row_lengths.append(np.full(count, local))
+            # Local pairs i >= j: the entry (i, j) or (j, i) in the lower
+            # triangle of J^T J is stored; the other one targets nnz.
+            first, second = _lower_pairs(local)
+            lower = np.minimum(part.targets[:, first * local + second], part.targets[:, second * local + first])
+            products.append((jacobian[:, first] * jacobian[:, second]).reshape(-1))
+            targets.append(lower[instance].reshape(-1))
+            block_lengths.append(np.full(count, first.size))
+        self.values = np.concatenate(values)
+        self.weight = np.concatenate(weights)
+        self.in_hessian = np.concatenate(in_hessian)
+        self.count = self.values.size
+        data, indices = np.concatenate(jacobians), np.concatenate(columns)
+        indptr = np.concatenate([[0], np.cumsum(np.concatenate(row_lengths))])
+        self.jacobian = sp.csr_matrix((data, indices, indptr), shape=(self.count, size))
+        self.transpose = sp.csc_matrix((data, indices, indptr), shape=(size, self.count))
+        block_indptr = np.concatenate([[0], np.cumsum(np.concatenate(block_lengths))])
+        self.blocks = sp.csc_matrix(
+            (np.concatenate(products), np.concatenate(targets), block_indptr), shape=(nnz, self.count)
+        )
 
     def violation(self, step: np.ndarray) -> np.ndarray:
         """max(0, -(c + a . d)) per row, for the step d."""
-        linear = self.values + np.einsum("rl,rl->r", self.jacobian, step[self.indices])
-        return np.maximum(0.0, -linear)
+        return np.maximum(0.0, -(self.values + self.jacobian @ step))
 
-    def gradient(self, coefficient: np.ndarray, size: int) -> np.ndarray:
-        """sum over rows of coefficient * a, scattered to the problem's variables."""
-        local = coefficient[:, None] * self.jacobian
-        return np.bincount(self.indices.reshape(-1), local.reshape(-1), minlength=size)
+    def gradient(self, coefficient: np.ndarray) -> np.ndarray:
+        """sum over rows of coefficient * a, over the problem's variables."""
+        return self.transpose @ coefficient
 
-    def hessian(self, coefficient: np.ndarray, nnz: int) -> np.ndarray | None:
-        """sum over rows of coefficient * a a^T, as J^T J data (lower triangle); None if all zero."""
-        touched = np.flatnonzero(coefficient)
-        if touched.size == 0:
-            return None
-        a = self.jacobian[touched]
-        blocks = (coefficient[touched, None] * a)[:, :, None] * a[:, None, :]
-        # Entries above the diagonal target nnz and are dropped.
-        return np.bincount(self.targets[touched].reshape(-1), blocks.reshape(-1), minlength=nnz + 1)[:nnz]
+    def hessian(self, coefficient: np.ndarray) -> np.ndarray:
+        """sum over rows of coefficient * a a^T, as J^T J data (lower triangle)."""
+        return self.blocks @ coefficient
 
 
 class CollisionCubicModel:
@@ -93,17 +128,13 @@ class CollisionCubicModel:
         ``solve(data, rhs)`` factors the matrix with J^T J data ``data`` and
         solves; it may raise ``numpy.linalg.LinAlgError``.
         """
-        families = [r for r in (_Rows(n, mu) for n in near) if r.values.size]
+        rows = _Rows(near, mu, self.size, self.nnz)
         data, gradient = hess.copy(), grad.copy()
-        for rows in families:
-            if not rows.in_hessian:
-                continue
-            # Their Gauss-Newton terms (residual mu^0.5 w^0.5 v^1.5) leave the model.
-            v = np.maximum(0.0, -rows.values)
-            block = rows.hessian(2.25 * rows.weight * v, self.nnz)
-            if block is not None:
-                data -= block
-            gradient -= rows.gradient(-1.5 * rows.weight * v**2, self.size)
+        if rows.count:
+            # The Gauss-Newton terms of the rows in J^T J (residual mu^0.5 w^0.5 v^1.5) leave the model.
+            v = np.where(rows.in_hessian, np.maximum(0.0, -rows.values), 0.0)
+            data -= rows.hessian(2.25 * rows.weight * v)
+            gradient -= rows.gradient(-1.5 * rows.weight * v**2)
         lower = sp.csc_matrix((data, self.rows, self.indptr), shape=(self.size, self.size))
         diagonal = data[self.diagonal]
 
@@ -112,7 +143,9 @@ class CollisionCubicModel:
 
         def model(d: np.ndarray) -> float:
             value = 0.5 * d @ quadratic(d) + gradient @ d
-            return float(value + 0.5 * sum(np.sum(r.weight * r.violation(d) ** 3) for r in families))
+            if rows.count:
+                value += 0.5 * rows.weight @ rows.violation(d) ** 3
+            return float(value)
 
         d = np.zeros(self.size)
         current = model(d)
@@ -121,12 +154,10 @@ class CollisionCubicModel:
             g = quadratic(d) + gradient
             matrix = data.copy()
             matrix[self.diagonal] += damping
-            for rows in families:
+            if rows.count:
                 v = rows.violation(d)
-                g -= rows.gradient(1.5 * rows.weight * v**2, self.size)
-                block = rows.hessian(3.0 * rows.weight * v, self.nnz)
-                if block is not None:
-                    matrix += block
+                g -= rows.gradient(1.5 * rows.weight * v**2)
+                matrix += rows.hessian(3.0 * rows.weight * v)
             newton = -solve(matrix, g)
             slope = float(g @ newton)
             # -slope / 2 estimates what the model can still lose (the Newton

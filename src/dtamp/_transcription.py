@@ -598,7 +598,8 @@ class Problem:
         """Per inequality family, the instances with a modelled row at x (the last cost point)."""
         assert self._last_cost is not None and np.array_equal(self._last_cost.x, x)
         near = self._last_cost.near
-        parts = self._near(x, self._buffers, self._last_cost.masks)
+        # One transfer of every family's arrays, not four per family.
+        parts = jax.device_get(self._near(x, self._buffers, self._last_cost.masks))
         out = []
         positions = [k for k, modelled in enumerate(self._modelled) if modelled]
         for k, (order, count, value, jac) in zip(positions, parts, strict=True):
