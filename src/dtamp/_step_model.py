@@ -52,7 +52,7 @@ class _Rows:
     that ``sum_k coefficient_k a_k a_k^T`` is the product ``B @ coefficient``.
     All three are assembled from their parts without sorting, and every
     evaluation of the model is then a few sparse products, not a pass over
-    every family (wall.yaml: 37 -> 12 ms per step after the warm-up).
+    every family.
     """
 
     def __init__(self, near: Sequence[NearRows], mu: float, size: int, nnz: int):
