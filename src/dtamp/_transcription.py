@@ -598,18 +598,19 @@ class Problem:
         """Per inequality family, the instances with a modelled row at x (the last cost point)."""
         assert self._last_cost is not None and np.array_equal(self._last_cost.x, x)
         near = self._last_cost.near
-        # One transfer of every family's arrays, not four per family.
-        parts = jax.device_get(self._near(x, self._buffers, self._last_cost.masks))
-        out = []
+        parts = self._near(x, self._buffers, self._last_cost.masks)
         positions = [k for k, modelled in enumerate(self._modelled) if modelled]
-        for k, (order, count, value, jac) in zip(positions, parts, strict=True):
-            count = int(count)
-            if count == 0:
-                continue
+        # Two transfers: the counts, then the arrays of the families with near
+        # instances (not four per family, nor the padded buffers of the others).
+        counts = jax.device_get([count for _, count, _, _ in parts])
+        taken = [(k, int(c), part) for k, c, part in zip(positions, counts, parts, strict=True) if int(c)]
+        fetched = jax.device_get([(order, value, jac) for _, _, (order, _, value, jac) in taken])
+        out = []
+        for (k, count, _), (order, value, jac) in zip(taken, fetched, strict=True):
             fam = self.families[k]
-            instances = np.asarray(order)[:count]
-            value = np.asarray(value)[:count]
-            rows = np.asarray(_near_mask(value, near if fam.near_model else 0.0))
+            instances = order[:count]
+            value = value[:count]
+            rows = _near_mask(value, near if fam.near_model else 0.0)
             out.append(
                 NearRows(
                     family=fam.name,
@@ -617,7 +618,7 @@ class Problem:
                     weight=float(fam.weight),
                     instances=instances,
                     values=value,
-                    jacobian=np.asarray(jac)[:count].reshape(count, value.shape[1], -1),
+                    jacobian=jac[:count].reshape(count, value.shape[1], -1),
                     indices=fam.indices[instances].astype(np.int64),
                     targets=self._run_targets[k][instances // self._runs[k]].astype(np.int64),
                     rows=rows,
