@@ -35,15 +35,59 @@ def solved(tmp_path_factory):
     return get
 
 
-def finite_difference_jacobian(residual, local, params, eps: float = 1e-6):
-    """Central differences of ``residual(local, params)`` in every component of ``local`` (one batched call)."""
+def compiled_batch(fn):
+    """``fn`` vmapped over its first axes and compiled.
+
+    Tests evaluate residuals and their derivatives this way, one compiled
+    call per family, not instance by instance through JAX's eager dispatch:
+    a collision family's residual measured 3-6x slower eagerly than compiled
+    (the eager path compiles every operation on its own), which made the
+    Jacobian tests the largest part of a cold CI run.
+    """
+    import jax
+
+    return jax.jit(jax.vmap(fn))
+
+
+def instances_of(family, x, picks):
+    """The gathered variables [K, n] and batched parameters of ``family``'s instances ``picks`` at ``x``."""
     import jax
     import jax.numpy as jnp
     import numpy as np
 
-    steps = eps * jnp.eye(local.shape[0])
-    batched = jax.jit(jax.vmap(residual, in_axes=(0, None)))
-    return np.asarray((batched(local + steps, params) - batched(local - steps, params)).T / (2 * eps))
+    picks = np.asarray(picks)
+    return jnp.asarray(np.asarray(x)[family.indices[picks]]), jax.tree_util.tree_map(
+        lambda a: jnp.asarray(a)[picks], family.params
+    )
+
+
+def finite_differences(residual, local, params, eps: float = 1e-6):
+    """``residual`` and its central-difference Jacobian at K instances, in one compiled call.
+
+    Args:
+        residual: The per-instance residual function.
+        local: Gathered variables, [K, n].
+        params: The K instances' parameters (batched).
+        eps: The difference step.
+
+    Returns:
+        The values [K, rows] and the Jacobians [K, rows, n].
+    """
+    import jax
+    import jax.numpy as jnp
+    import numpy as np
+
+    # Every instance's point and its 2n shifted points in one batch: one
+    # compiled residual per family (the program a value check needs anyway).
+    local = np.asarray(local)
+    count, n = local.shape
+    steps = eps * np.eye(n)
+    points = np.concatenate([local[:, None, :], local[:, None, :] + steps, local[:, None, :] - steps], axis=1)
+    repeated = jax.tree_util.tree_map(lambda a: jnp.repeat(jnp.asarray(a), 2 * n + 1, axis=0), params)
+    values = np.asarray(compiled_batch(residual)(jnp.asarray(points.reshape(count * (2 * n + 1), n)), repeated))
+    values = values.reshape(count, 2 * n + 1, -1)
+    jacobian = (values[:, 1 : n + 1] - values[:, n + 1 :]) / (2 * eps)
+    return values[:, 0], np.swapaxes(jacobian, 1, 2)
 
 
 @pytest.fixture(autouse=True, scope="module")

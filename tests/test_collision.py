@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import dataclasses
+import functools
 import shutil
 from pathlib import Path
 
@@ -28,7 +29,7 @@ from dtamp._transcription import Problem, initial_guess
 from dtamp.check import check_collisions, check_result
 from dtamp.terms import collision as collision_terms
 
-from .conftest import finite_difference_jacobian
+from .conftest import compiled_batch, finite_differences, instances_of
 
 REPO = Path(__file__).resolve().parent.parent
 rng = np.random.default_rng(7)
@@ -286,13 +287,11 @@ def test_collision_linearization_matches_finite_differences():
         if fam.linearize is None:
             continue
         seen.add(fam.name)
-        for k in np.random.default_rng(4).choice(fam.instances, size=2, replace=False):
-            local = jnp.asarray(x[fam.indices[k]])
-            params = jax.tree_util.tree_map(lambda a, k=k: jnp.asarray(a)[k], fam.params)
-            value, jac = jax.jit(fam.linearize)(local, params)
-            np.testing.assert_allclose(np.asarray(value), np.asarray(fam.residual(local, params)), atol=1e-12)
-            fd = finite_difference_jacobian(fam.residual, local, params)
-            np.testing.assert_allclose(np.asarray(jac), fd, atol=1e-5, err_msg=fam.name)
+        local, params = instances_of(fam, x, np.random.default_rng(4).choice(fam.instances, size=2, replace=False))
+        value, jac = compiled_batch(fam.linearize)(local, params)
+        expected, fd = finite_differences(fam.residual, local, params)
+        np.testing.assert_allclose(np.asarray(value), expected, atol=1e-12)
+        np.testing.assert_allclose(np.asarray(jac), fd, atol=1e-5, err_msg=fam.name)
     assert {
         "self_collision",
         "environment_collision",
@@ -350,7 +349,7 @@ def test_active_set_linearization_equals_the_full_one(monkeypatch):
         x = x0 + rng.normal(0.0, scale, x0.size)
         for fam, (idx, params, _) in zip(active.families, active._data, strict=True):
             if fam.active_fraction:
-                values = np.asarray(jax.vmap(fam.residual)(jnp.asarray(x)[idx], params))
+                values = np.asarray(compiled_batch(fam.residual)(jnp.asarray(x)[idx], params))
                 count = int((values.min(axis=1) < 0).sum())
                 if count:
                     branches.add(count <= np.ceil(fam.active_fraction * fam.instances))
@@ -380,9 +379,11 @@ def test_shared_robot_geometry_gives_the_same_cost():
     for fam in problem.families:
         if not fam.shared:
             continue
-        values = tuple(jax.vmap(table.function)(x[table.indices], table.params)[rows] for table, rows in fam.shared)
-        with_tables = np.asarray(fam.batch_residual(x[fam.indices], fam.params, values))
-        alone = np.asarray(fam.batch_residual(x[fam.indices], fam.params))
+        values = tuple(
+            compiled_batch(table.function)(x[table.indices], table.params)[rows] for table, rows in fam.shared
+        )
+        with_tables = np.asarray(jax.jit(fam.batch_residual)(x[fam.indices], fam.params, values))
+        alone = np.asarray(jax.jit(fam.batch_residual)(x[fam.indices], fam.params))
         np.testing.assert_allclose(with_tables, alone, rtol=1e-12, atol=1e-12, err_msg=fam.name)
     problem = dtamp.build_problem(dtamp.load_scene(REPO / "scenes" / "paper" / "wall.yaml"))
     assert len({t.key for f in problem.families for t, _ in f.shared}) == 2
@@ -400,7 +401,8 @@ def test_broad_phase_keeps_every_violated_row_exact(monkeypatch):
     the block's box) and wall.yaml (the mobile base's box).
     """
     chunks = set()
-    for name, fraction in (("chain_2", collision_terms.NEAR_FRACTION), ("wall", 0.002)):
+    default_fraction = collision_terms.NEAR_FRACTION
+    for name, fraction in (("chain_2", default_fraction), ("wall", 0.002)):
         monkeypatch.setattr(collision_terms, "NEAR_FRACTION", fraction)
         problem = dtamp.build_problem(dtamp.load_scene(REPO / "scenes" / "paper" / f"{name}.yaml"))
         rng = np.random.default_rng(6)
@@ -409,7 +411,7 @@ def test_broad_phase_keeps_every_violated_row_exact(monkeypatch):
         for fam, (idx, params, _) in zip(problem.families, problem._data, strict=True):
             if fam.batch_residual is None:
                 continue
-            exact = np.asarray(jax.vmap(fam.residual)(jnp.asarray(x)[idx], params))
+            exact = np.asarray(compiled_batch(fam.residual)(jnp.asarray(x)[idx], params))
             culled = np.asarray(jax.jit(fam.batch_residual)(jnp.asarray(x)[idx], params))
             violated = exact < 0
             np.testing.assert_allclose(culled[violated], exact[violated], rtol=1e-12, atol=1e-12, err_msg=fam.name)
@@ -417,17 +419,21 @@ def test_broad_phase_keeps_every_violated_row_exact(monkeypatch):
             # Rows the broad phase cleared carry their bound, not the distance.
             checked += int(np.sum(culled != exact))
             spec = fam.batch_residual.__self__
-            geometry = jax.vmap(spec.geometry)(jnp.asarray(x)[idx], params)
+            geometry = compiled_batch(spec.geometry)(jnp.asarray(x)[idx], params)
             for kernel, gather in spec.pairs.gathers.items():
                 # Families without a hand switch: there every pair near by its bound is computed.
                 if kernel in collision_terms._BOUNDS and not spec.switch_weights:
-                    bound = collision_terms.pair_bounds(kernel, geometry[:, gather], spec.pairs.constants[kernel])
+                    bounds = jax.jit(functools.partial(collision_terms.pair_bounds, kernel))
+                    bound = bounds(geometry[:, gather], spec.pairs.constants[kernel])
                     near = int(np.sum(np.asarray(bound) <= spec.margin))
                     # More near pairs than one chunk holds: the loop's other chunks ran.
                     chunks.add(near > np.ceil(fraction * bound.size))
         assert checked > 0
-        cost = problem.cost(x, (1e3, 1e6))[0]
-        assert np.isfinite(cost) and cost > 0
+        if fraction == default_fraction:
+            # The whole cost kernel with the broad phase (the other fraction's
+            # kernel would compile for half a minute for the same check).
+            cost = problem.cost(x, (1e3, 1e6))[0]
+            assert np.isfinite(cost) and cost > 0
     assert True in chunks
 
 

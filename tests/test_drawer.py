@@ -14,7 +14,7 @@ import dtamp
 from dtamp._plan import Event, drawer_events
 from dtamp._transcription import initial_guess
 
-from .conftest import SCENES, finite_difference_jacobian
+from .conftest import SCENES, compiled_batch, finite_differences, instances_of
 
 BASE = yaml.safe_load((SCENES / "paper" / "drawer.yaml").read_text())
 
@@ -56,13 +56,9 @@ def test_handle_families_match_finite_differences(drawer_problem):
         if not fam.name.startswith("handle") and fam.name not in ("capacity", "velocity", "position"):
             continue
         names.add(fam.name)
-        for k in rng.choice(fam.instances, size=min(2, fam.instances), replace=False):
-            local = jnp.asarray(x[fam.indices[k]])
-            params = jax.tree_util.tree_map(lambda a, k=k: jnp.asarray(a)[k], fam.params)
-            jac = np.asarray(jax.jit(jax.jacrev(fam.residual))(local, params))
-            np.testing.assert_allclose(
-                jac, finite_difference_jacobian(fam.residual, local, params), atol=2e-6, rtol=1e-5
-            )
+        local, params = instances_of(fam, x, rng.choice(fam.instances, size=min(2, fam.instances), replace=False))
+        jac = np.asarray(compiled_batch(jax.jacrev(fam.residual))(local, params))
+        np.testing.assert_allclose(jac, finite_differences(fam.residual, local, params)[1], atol=2e-6, rtol=1e-5)
     assert {"handle_position", "handle_velocity", "handle_weight_bounds", "capacity"} <= names
 
 

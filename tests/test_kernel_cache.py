@@ -76,7 +76,6 @@ def test_objective_weights_are_arguments_not_baked_constants(tmp_path, monkeypat
     _, objective_heavy = second.cost(x, (1e3, 1e6))
     import jax
 
-    part = sum(
-        float(f.weight) * float(np.sum(np.asarray(jax.vmap(f.residual)(x[f.indices], f.params)) ** 2)) for f in only
-    )
+    values = [np.asarray(jax.jit(jax.vmap(f.residual))(x[f.indices], f.params)) for f in only]
+    part = sum(float(f.weight) * float(np.sum(v**2)) for f, v in zip(only, values, strict=True))
     np.testing.assert_allclose(objective_heavy - objective_base, 2.0 * part, rtol=1e-9)

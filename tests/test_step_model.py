@@ -13,7 +13,7 @@ from dtamp._step_model import CollisionCubicModel, _Rows
 from dtamp._transcription import initial_guess, warmup_mask
 from dtamp.check import check_result
 
-from .conftest import SCENES
+from .conftest import SCENES, compiled_batch, instances_of
 
 NEAR = 0.005
 
@@ -76,11 +76,10 @@ def test_near_rows_are_exact_and_include_satisfied_ones(wall_after_warmup):
     satisfied = 0
     for rows in near:
         fam = problem.families[rows.position]
-        for k, instance in enumerate(rows.instances[:4]):
-            np.testing.assert_array_equal(rows.indices[k], fam.indices[instance])
-            params = {key: value[instance] for key, value in fam.params.items()}
-            value = np.asarray(fam.residual(x[fam.indices[instance]], params))
-            np.testing.assert_allclose(rows.values[k], value, atol=1e-9)
+        first = np.asarray(rows.instances[:4])
+        np.testing.assert_array_equal(rows.indices[: len(first)], fam.indices[first])
+        values = np.asarray(compiled_batch(fam.residual)(*instances_of(fam, x, first)))
+        np.testing.assert_allclose(rows.values[: len(first)], values, atol=1e-9)
         assert (rows.values[rows.rows] < NEAR).all()
         satisfied += int(((rows.values >= 0) & rows.rows).sum())
     assert satisfied > 0

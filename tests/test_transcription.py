@@ -7,7 +7,7 @@ import scipy.sparse
 import dtamp
 from dtamp._transcription import initial_guess
 
-from .conftest import SCENES, finite_difference_jacobian
+from .conftest import SCENES, compiled_batch, finite_differences, instances_of
 
 TABLE_I = {1: 305, 2: 436, 3: 567, 4: 698, 5: 829}
 
@@ -73,19 +73,17 @@ def _check_family_jacobians(problem) -> set[str]:
     names = set()
     for fam in problem.families:
         names.add(fam.name)
-        for k in rng.choice(fam.instances, size=min(3, fam.instances), replace=False):
-            local = jnp.asarray(x[fam.indices[k]])
-            params = jax.tree_util.tree_map(lambda a, k=k: jnp.asarray(a)[k], fam.params)
-            jac = np.asarray(jax.jit(jax.jacrev(fam.residual))(local, params))
-            fd = finite_difference_jacobian(fam.residual, local, params)
-            np.testing.assert_allclose(jac, fd, atol=2e-6, rtol=1e-5, err_msg=fam.name)
-            if fam.linearize is not None:
-                # A family's own linearization (the velocity constraint's
-                # per-robot blocks) must agree with autodiff of its residual.
-                value, custom = jax.jit(fam.linearize)(local, params)
-                np.testing.assert_allclose(np.asarray(value), np.asarray(fam.residual(local, params)), atol=1e-12)
-                np.testing.assert_allclose(np.asarray(custom), jac, atol=1e-9, rtol=1e-7, err_msg=fam.name)
-                checked.add(fam.name)
+        local, params = instances_of(fam, x, rng.choice(fam.instances, size=min(3, fam.instances), replace=False))
+        jac = np.asarray(compiled_batch(jax.jacrev(fam.residual))(local, params))
+        expected, fd = finite_differences(fam.residual, local, params)
+        np.testing.assert_allclose(jac, fd, atol=2e-6, rtol=1e-5, err_msg=fam.name)
+        if fam.linearize is not None:
+            # A family's own linearization (the velocity constraint's
+            # per-robot blocks) must agree with autodiff of its residual.
+            value, custom = compiled_batch(fam.linearize)(local, params)
+            np.testing.assert_allclose(np.asarray(value), expected, atol=1e-12)
+            np.testing.assert_allclose(np.asarray(custom), jac, atol=1e-9, rtol=1e-7, err_msg=fam.name)
+            checked.add(fam.name)
     expected = {
         "position",
         "velocity",
@@ -128,8 +126,9 @@ def test_assembled_gradient_and_gauss_newton_matrix(table_problem):
                 parts.append(jnp.sqrt(fam.weight * penalty[1]) * jnp.maximum(0.0, -value) ** 1.5)
         return jnp.concatenate(parts)
 
-    r = np.asarray(all_residuals(jnp.asarray(x)))
-    jac = np.asarray(jax.jacfwd(all_residuals)(jnp.asarray(x)))
+    # Compiled: eager forward mode over every variable took minutes in CI.
+    r = np.asarray(jax.jit(all_residuals)(jnp.asarray(x)))
+    jac = np.asarray(jax.jit(jax.jacfwd(all_residuals))(jnp.asarray(x)))
     assert r.shape[0] == problem.rows
     np.testing.assert_allclose(cost, r @ r, rtol=1e-10)
     np.testing.assert_allclose(grad, jac.T @ r, rtol=1e-8, atol=1e-8)
