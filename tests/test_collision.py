@@ -376,12 +376,16 @@ def test_shared_robot_geometry_gives_the_same_cost():
     x = jnp.asarray(initial_guess(problem) + rng.normal(0.0, 0.2, problem.size))
     merged = [f for f in problem.families if f.shared and len({s.split("/")[0] for s in f.subjects}) > 1]
     assert merged
+    # Each table once, as the cost kernel does; every family reads its rows of it.
+    tables = {
+        table.key: compiled_batch(table.function)(x[table.indices], table.params)
+        for fam in problem.families
+        for table, _ in fam.shared
+    }
     for fam in problem.families:
         if not fam.shared:
             continue
-        values = tuple(
-            compiled_batch(table.function)(x[table.indices], table.params)[rows] for table, rows in fam.shared
-        )
+        values = tuple(tables[table.key][rows] for table, rows in fam.shared)
         with_tables = np.asarray(jax.jit(fam.batch_residual)(x[fam.indices], fam.params, values))
         alone = np.asarray(jax.jit(fam.batch_residual)(x[fam.indices], fam.params))
         np.testing.assert_allclose(with_tables, alone, rtol=1e-12, atol=1e-12, err_msg=fam.name)

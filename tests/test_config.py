@@ -7,7 +7,7 @@ import os
 import jax
 import jax.numpy as jnp
 
-from dtamp._config import XLA_CPU_FLAGS, XLA_FLAGS_RELEASES, _jaxlib_version, xla_flags
+from dtamp._config import XLA_CPU_FLAGS, XLA_FLAGS_RELEASES, _jaxlib_version, flags_apply, xla_flags
 
 FLAG = "xla_cpu_experimental_ynn_fusion_type"
 
@@ -33,9 +33,8 @@ def test_a_flag_the_user_set_is_kept_and_the_opt_out_adds_none():
 
 def test_this_process_compiles_without_ynnpack_fusions():
     """dtamp was imported before any JAX computation, so its flags took effect."""
-    release = tuple(int(p) for p in _jaxlib_version().split(".")[:2])
     text = jax.jit(lambda v: jnp.sum(jnp.maximum(0.0, -v) ** 3)).lower(jnp.ones((99, 96))).compile().as_text() or ""
-    if release in XLA_FLAGS_RELEASES and os.environ.get("DTAMP_XLA_FLAGS") is None:
+    if flags_apply(_jaxlib_version()) and os.environ.get("DTAMP_XLA_FLAGS") is None:
         assert f"--{FLAG}=" in os.environ["XLA_FLAGS"]
         assert "ynn_fusion" not in text
     else:

@@ -46,15 +46,20 @@ def xla_flags(current: str, jaxlib_version: str, opt_out: str | None = None) -> 
     """
     if opt_out is not None and opt_out.lower() in ("", "off", "0", "none"):
         return current
-    try:
-        release = tuple(int(part) for part in jaxlib_version.split(".")[:2])
-    except ValueError:
-        return current
-    if release not in XLA_FLAGS_RELEASES:
+    if not flags_apply(jaxlib_version):
         return current
     present = {item.lstrip("-").split("=", 1)[0] for item in current.split()}
     added = [f"--{name}={value}" for name, value in XLA_CPU_FLAGS.items() if name not in present]
     return " ".join([current, *added]).strip()
+
+
+def flags_apply(jaxlib_version: str) -> bool:
+    """Whether :data:`XLA_CPU_FLAGS` are known to this jaxlib release (a version that does not parse: no)."""
+    try:
+        release = tuple(int(part) for part in jaxlib_version.split(".")[:2])
+    except ValueError:
+        return False
+    return release in XLA_FLAGS_RELEASES
 
 
 def _jaxlib_version() -> str:
