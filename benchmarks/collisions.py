@@ -10,7 +10,12 @@ the problem with collisions on and off, compile, then time
   families' violated sample times come from it;
 * ``cost_ms``: one cost evaluation (the line search), mean of 20;
 * ``solve_s``, ``iterations``, ``status``: a steady-state solve (after a
-  first solve that compiles), and ``per_iteration_ms`` = solve_s / iterations.
+  first solve that compiles), and ``per_iteration_ms`` = solve_s / iterations;
+* inside that solve, every call timed: ``solve_linearizations`` and
+  ``solve_cost_evaluations`` (the line search's trials), their mean and
+  largest times (``solve_linearize_ms``, ``solve_linearize_max_ms``,
+  ``solve_cost_ms``), so that the iterates with many pairs in contact
+  count as often as the solve meets them.
 
 Run by hand, not in CI: ``python benchmarks/collisions.py [SCENE ...] [--set KEY=VALUE ...]``.
 Writes ``benchmarks/collisions.json`` (only without ``--set``, which changes
@@ -45,7 +50,26 @@ def measure(path: str, collisions: bool, overrides: list[str]) -> dict:
     x = initial_guess(problem)
     penalty = (scene.penalty.equality, scene.penalty.inequality)
     dtamp.solve(scene, problem=problem)
+    timed: dict[str, list[float]] = {"linearize": [], "cost": []}
+
+    def timer(name: str, kind: str):
+        call = getattr(problem, name)
+
+        def timed_call(*args, **kwargs):
+            start = time.perf_counter()
+            out = call(*args, **kwargs)
+            timed[kind].append(1000 * (time.perf_counter() - start))
+            return out
+
+        setattr(problem, name, timed_call)
+
+    # The step model's solver linearizes by linearize_with_near_rows instead.
+    names = {"linearize": "linearize", "linearize_with_near_rows": "linearize", "cost": "cost"}
+    for name, kind in names.items():
+        timer(name, kind)
     result = dtamp.solve(scene, problem=problem)
+    for name in names:
+        delattr(problem, name)
     report = result.report
 
     def mean_ms(fn, point) -> float:
@@ -71,6 +95,11 @@ def measure(path: str, collisions: bool, overrides: list[str]) -> dict:
         "solve_s": round(report.solve_s, 3),
         "iterations": report.iterations,
         "per_iteration_ms": round(1000 * report.solve_s / max(report.iterations, 1), 2),
+        "solve_linearizations": len(timed["linearize"]),
+        "solve_linearize_ms": round(float(np.mean(timed["linearize"])), 2),
+        "solve_linearize_max_ms": round(float(np.max(timed["linearize"])), 2),
+        "solve_cost_evaluations": len(timed["cost"]),
+        "solve_cost_ms": round(float(np.mean(timed["cost"])), 2),
         "status": report.status,
         "max_violation": float(max(report.max_violation.values(), default=0.0)),
         "events": [e.describe() for e in result.events],
@@ -94,7 +123,9 @@ def main() -> None:
                 f"linearize {row['linearize_ms']:7.2f} / {row['linearize_at_solution_ms']:7.2f} ms  "
                 f"cost {row['cost_ms']:6.2f} ms  "
                 f"solve {row['solve_s']:6.2f} s  {row['iterations']:4d} it  {row['per_iteration_ms']:6.1f} ms/it  "
-                f"{row['status']}",
+                f"{row['status']}; in the solve: {row['solve_linearizations']} linearizations "
+                f"{row['solve_linearize_ms']:.2f} ms (at most {row['solve_linearize_max_ms']:.2f}), "
+                f"{row['solve_cost_evaluations']} costs {row['solve_cost_ms']:.2f} ms",
                 flush=True,
             )
     if not overrides:

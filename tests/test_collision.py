@@ -334,7 +334,10 @@ def test_active_set_linearization_equals_the_full_one(monkeypatch):
     Checked at a point where few instances are violated (one chunk of
     ``ACTIVE_FRACTION``) and at points where many are (several chunks), both
     right after a cost evaluation at another point (the violated instances
-    must be found anew) and after one at the same point (they are reused).
+    must be found anew), after one at the same point (they are reused) and
+    after a bounded one there that stopped early (they are not known). The
+    bounded cost itself: the whole cost when it is below the bound, a lower
+    bound above it otherwise.
     """
     scene = dtamp.load_scene(REPO / "scenes" / "paper" / "chain_1.yaml")
     active = dtamp.build_problem(scene)
@@ -347,15 +350,26 @@ def test_active_set_linearization_equals_the_full_one(monkeypatch):
     branches = set()
     for scale in (0.01, 0.3, 1.0):
         x = x0 + rng.normal(0.0, scale, x0.size)
+        violated = 0
         for fam, (idx, params, _) in zip(active.families, active._data, strict=True):
             if fam.active_fraction:
                 values = np.asarray(compiled_batch(fam.residual)(jnp.asarray(x)[idx], params))
                 count = int((values.min(axis=1) < 0).sum())
+                violated += count
                 if count:
                     branches.add(count <= np.ceil(fam.active_fraction * fam.instances))
         cost_f, grad_f, hess_f, viol_f = full.linearize(x, (1e3, 1e6))
-        for last_cost_at in (x0, x):
-            active.cost(last_cost_at, (1e3, 1e6))
+        # Bounded (the line search): complete below the bound, bitwise; a
+        # lower bound above it when the cheap families already exceed it.
+        total, objective = active.cost(x, (1e3, 1e6))
+        assert active.cost(x, (1e3, 1e6), bound=total) == (total, objective)
+        partial, no_objective = active.cost(x, (1e3, 1e6), bound=-1.0)
+        assert -1.0 < partial <= total and np.isnan(no_objective)
+        if not violated:  # the skipped part is the collision families' (0 here)
+            assert partial == total
+        # Last, a partial evaluation at x: its missing masks must not be reused.
+        for last_cost_at, bound in ((x0, np.inf), (x, np.inf), (x, -1.0)):
+            active.cost(last_cost_at, (1e3, 1e6), bound=bound)
             cost_a, grad_a, hess_a, viol_a = active.linearize(x, (1e3, 1e6))
             np.testing.assert_allclose(cost_a, cost_f, rtol=1e-12)
             np.testing.assert_allclose(grad_a, grad_f, rtol=1e-10, atol=1e-10 * np.abs(grad_f).max())

@@ -365,8 +365,11 @@ def gauss_newton(
         trial, trial_cost, trial_objective = x, cost, objective
         while alpha >= _MIN_STEP_FRACTION:
             trial = x + alpha * step
-            trial_cost, trial_objective = problem.cost(trial, tuple(mu), near)
-            if np.isfinite(trial_cost) and trial_cost <= cost + _ARMIJO * alpha * slope:
+            # Armijo's bound: a trial the cheap families already put above it
+            # is rejected without evaluating the collision families.
+            bound = cost + _ARMIJO * alpha * slope
+            trial_cost, trial_objective = problem.cost(trial, tuple(mu), near, bound)
+            if np.isfinite(trial_cost) and trial_cost <= bound:
                 accepted = True
                 break
             alpha *= 0.5

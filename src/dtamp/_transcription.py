@@ -15,6 +15,7 @@ per instance and scattered into a sparsity pattern computed once.
 from __future__ import annotations
 
 import dataclasses
+import math
 import time
 from collections.abc import Callable, Sequence
 from typing import Any, Literal, NamedTuple
@@ -341,9 +342,9 @@ class Problem:
             data, scatter, _ = packed.unpack(buffers)
             return _linearize_impl(spec, x, penalty, data, scatter, masks[0], size, nnz)
 
-        def cost_kernel(x, penalty, near, buffers):
+        def cost_kernel(x, penalty, near, bound, buffers):
             data, _, shared = packed.unpack(buffers)
-            return _cost_impl(spec, tables, x, penalty, near, data, shared)
+            return _cost_impl(spec, tables, x, penalty, near, bound, data, shared)
 
         def near_kernel(x, buffers, masks):
             return _near_impl(spec, modelled, x, packed.unpack(buffers)[0], masks[1])
@@ -488,7 +489,7 @@ class Problem:
             self._kernel_key(),
             {
                 "linearize": (self._linearize, (x, penalty, self._buffers, self._no_masks)),
-                "cost": (self._cost, (x, penalty, jnp.zeros(()), self._buffers)),
+                "cost": (self._cost, (x, penalty, jnp.zeros(()), jnp.zeros(()), self._buffers)),
             },
         )
         if loaded is not None:
@@ -552,17 +553,27 @@ class Problem:
         grad = values[1 + count : 1 + count + self.size]
         return float(values[0]), raw, grad, values[1 + count + self.size :]
 
-    def cost(self, x: np.ndarray, penalty: tuple[float, float], near: float = 0.0) -> tuple[float, float]:
+    def cost(
+        self, x: np.ndarray, penalty: tuple[float, float], near: float = 0.0, bound: float = math.inf
+    ) -> tuple[float, float]:
         """(total cost, objective part) at x.
 
         ``near``: also note the active-set families' instances with a row
         below ``near``, for :meth:`linearize_with_near_rows` at this point.
+        ``bound``: for a caller that only needs to know whether the cost
+        exceeds it (the line search). When the families outside the active
+        set already sum to more, the active-set (collision) families are not
+        evaluated, and the result is that partial sum, a lower bound of the
+        cost above ``bound``, with a NaN objective.
         """
         x = np.asarray(x, dtype=np.float64)
-        costs, masks = self._cost(x, np.asarray(penalty, dtype=np.float64), np.float64(near), self._buffers)
-        total, objective = (float(c) for c in np.asarray(costs))
+        costs, masks = self._cost(
+            x, np.asarray(penalty, dtype=np.float64), np.float64(near), np.float64(bound), self._buffers
+        )
+        total, objective, exceeded = (float(c) for c in np.asarray(costs))
         weights = (float(penalty[0]), float(penalty[1]))
-        self._last_cost = _CostPoint(x.copy(), masks, near, weights, total)
+        # A partial evaluation has no instance masks for the linearization.
+        self._last_cost = None if exceeded else _CostPoint(x.copy(), masks, near, weights, total)
         return total, objective
 
     def linearize_with_near_rows(
@@ -691,17 +702,61 @@ def _active_capacity(family: ResidualFamily) -> int:
     return capacity if capacity < family.instances else 0
 
 
-def _accumulate(terms, grad, hess, run_idx, target):
-    """Add one family's J^T r and J^T J blocks; rows of runs of instances are stacked first."""
+def _accumulate(terms, grad, hess, run_idx, target, violated_rows=None):
+    """Add one family's J^T r and J^T J blocks; rows of runs of instances are stacked first.
+
+    ``violated_rows`` ([runs, rows] booleans, one instance per run): J^T J
+    sums only these rows (:func:`_violated_row_blocks`).
+    """
     _value, r, jac = terms
     runs, local = run_idx.shape
     r = r.reshape(runs, -1)
     jac = jac.reshape(runs, -1, local)
     grad = grad.at[run_idx].add(jnp.einsum("im,iml->il", r, jac))
+    if violated_rows is None:
+        blocks = jnp.einsum("iml,imk->ilk", jac, jac)
+    else:
+        blocks = _violated_row_blocks(jac, violated_rows)
     # Entries above the diagonal go to index nnz, which the scatter drops.
-    blocks = jnp.einsum("iml,imk->ilk", jac, jac).reshape(-1)
-    hess = hess.at[target.reshape(-1)].add(blocks, mode="drop")
+    hess = hess.at[target.reshape(-1)].add(blocks.reshape(-1), mode="drop")
     return jnp.sum(r * r), grad, hess
+
+
+#: J^T J of an active-set instance sums its violated rows this many at a
+#: time (:func:`_violated_row_blocks`); families with fewer rows than twice
+#: this sum them all.
+ROW_BLOCK = 16
+
+
+def _violated_row_blocks(jac, violated_rows):
+    """``J^T J`` per instance ([I, n, n]) over its violated rows only.
+
+    A satisfied row of the cubic penalty has a zero Jacobian row, so the
+    sum over the violated ones is the whole of ``J^T J``. A collision
+    instance has tens of rows (pairs) of which a few are violated: the
+    violated rows are moved to the front, in their order, and summed
+    ``ROW_BLOCK`` at a time until every instance's are done (one block
+    nearly always), instead of one product over every row.
+    """
+    instances, rows, n = jac.shape
+    if rows < 2 * ROW_BLOCK:
+        return jnp.einsum("iml,imk->ilk", jac, jac)
+    counts = jnp.sum(violated_rows, axis=1)
+    blocks = -(-rows // ROW_BLOCK)
+    # Stable: violated rows first, in row order; padded to whole blocks.
+    order = jnp.argsort(~violated_rows, axis=1, stable=True)
+    order = jnp.pad(order, ((0, 0), (0, blocks * ROW_BLOCK - rows)))
+
+    def block(state):
+        b, total = state
+        picked = jax.lax.dynamic_slice_in_dim(order, b * ROW_BLOCK, ROW_BLOCK, axis=1)
+        part = jnp.take_along_axis(jac, picked[:, :, None], axis=1)
+        valid = b * ROW_BLOCK + jnp.arange(ROW_BLOCK)[None, :] < counts[:, None]
+        part = jnp.where(valid[:, :, None], part, 0.0)
+        return b + 1, total + jnp.einsum("iml,imk->ilk", part, part)
+
+    state = (jnp.zeros((), jnp.int32), jnp.zeros((instances, n, n), jac.dtype))
+    return jax.lax.while_loop(lambda s: s[0] * ROW_BLOCK < jnp.max(counts), block, state)[1]
 
 
 def _active_set_terms(
@@ -731,8 +786,10 @@ def _active_set_terms(
         r, jac = jnp.where(valid, r, 0.0), jnp.where(valid[:, :, None], jac, 0.0)
         # Satisfied instances add no violation, so the largest is among these.
         worst = jnp.maximum(worst, jnp.max(jnp.where(valid, jnp.maximum(0.0, -chunk_value), 0.0)))
+        # A non-finite row counts as violated, as in the cost evaluation.
+        rows = valid & ~(chunk_value >= 0.0)
         # Each active instance is a run of its own, with its run's targets.
-        part, grad, hess = _accumulate((chunk_value, r, jac), grad, hess, idx[active], target[active // run])
+        part, grad, hess = _accumulate((chunk_value, r, jac), grad, hess, idx[active], target[active // run], rows)
         return c + 1, cost + part, worst, grad, hess
 
     state = (jnp.zeros((), jnp.int32), jnp.zeros(()), jnp.zeros(()), grad, hess)
@@ -770,36 +827,75 @@ def _linearize_impl(spec, x, penalty, data, scatter, violated, size, nnz):
     return jnp.concatenate([cost[None], jnp.stack(raw), grad, hess])
 
 
-def _cost_impl(spec, tables, x, penalty, near, data, shared):
-    """Total cost, its objective part and, per active-set family, its violated and near instances."""
+def _cost_impl(spec, tables, x, penalty, near, bound, data, shared):
+    """[total, objective part, 1 if partly evaluated] and the active-set families' violated and near instances.
+
+    The families outside the active set come first. When they already sum to
+    more than ``bound``, the active-set families (the collision ones, most
+    of a cost evaluation) are skipped, and the total is that partial sum. The
+    parts are added in family order either way: rounding is monotone, so a
+    partial sum of these non-negative parts never exceeds the whole, and a
+    complete total is bitwise what it was without the bound.
+    """
     functions, reads = tables
     table_data, family_rows = shared
-    values = [jax.vmap(fn)(x[idx], params) for fn, (idx, params) in zip(functions, table_data, strict=True)]
-    total = jnp.zeros(())
+    # The families outside the active set that read no shared table first.
+    parts: list[Any] = [None] * len(spec)
     objective = jnp.zeros(())
-    violated, close = [], []
-    for (_, kind, _, capacity, _, batch), (idx, params, weight), read, rows in zip(
-        spec, data, reads, family_rows, strict=True
+    for k, ((_, kind, _, capacity, _, batch), (idx, params, weight), read) in enumerate(
+        zip(spec, data, reads, strict=True)
     ):
-        if read:
-            value = batch(x[idx], params, tuple(values[t][r] for t, r in zip(read, rows, strict=True)))
-        else:
-            value = batch(x[idx], params)
-        if capacity:
-            # A non-finite row counts as violated, so that it reaches the cost.
-            violated.append(jnp.any(~(value >= 0.0), axis=1))
-            close.append(jnp.any(_near_mask(value, near), axis=1))
-        if kind == "objective":
-            part = weight * jnp.sum(value * value)
-            objective = objective + part
-        elif kind == "equality":
-            part = weight * penalty[0] * jnp.sum(value * value)
-        else:
-            part = weight * penalty[1] * jnp.sum(jnp.maximum(0.0, -value) ** 3)
-        total = total + part
-    masks = jnp.stack([jnp.concatenate(violated), jnp.concatenate(close)]) if violated else jnp.zeros((2, 0), bool)
-    # Cost and objective in one array: one transfer to the host.
-    return jnp.stack([total, objective]), masks
+        if not capacity and not read:
+            parts[k] = _family_cost(kind, weight, penalty, batch(x[idx], params))
+            if kind == "objective":
+                objective = objective + parts[k]
+    partial = jnp.zeros(())
+    for part in parts:
+        if part is not None:
+            partial = partial + part
+    instances = sum(idx.shape[0] for (_, _, _, capacity, _, _), (idx, _, _) in zip(spec, data, strict=True) if capacity)
+
+    def complete(_):
+        later_objective: list[Any] = []
+        values = [jax.vmap(fn)(x[idx], params) for fn, (idx, params) in zip(functions, table_data, strict=True)]
+        total = jnp.zeros(())
+        violated, close = [], []
+        for k, ((_, kind, _, capacity, _, batch), (idx, params, weight), read, rows) in enumerate(
+            zip(spec, data, reads, family_rows, strict=True)
+        ):
+            part = parts[k]
+            if part is None:
+                if read:
+                    value = batch(x[idx], params, tuple(values[t][r] for t, r in zip(read, rows, strict=True)))
+                else:
+                    value = batch(x[idx], params)
+                if capacity:
+                    # A non-finite row counts as violated, so that it reaches the cost.
+                    violated.append(jnp.any(~(value >= 0.0), axis=1))
+                    close.append(jnp.any(_near_mask(value, near), axis=1))
+                part = _family_cost(kind, weight, penalty, value)
+                if kind == "objective":
+                    later_objective.append(part)
+            total = total + part
+        masks = jnp.stack([jnp.concatenate(violated), jnp.concatenate(close)]) if violated else jnp.zeros((2, 0), bool)
+        return jnp.stack([total, sum(later_objective, objective), jnp.zeros(())]), masks
+
+    def exceeded(_):
+        return jnp.stack([partial, jnp.full((), jnp.nan), jnp.ones(())]), jnp.zeros((2, instances), bool)
+
+    if not instances:
+        return complete(None)
+    # Cost, objective and the flag in one array: one transfer to the host.
+    return jax.lax.cond(partial > bound, exceeded, complete, None)
+
+
+def _family_cost(kind, weight, penalty, value):
+    """One family's part of the penalized cost from its values."""
+    if kind == "objective":
+        return weight * jnp.sum(value * value)
+    if kind == "equality":
+        return weight * penalty[0] * jnp.sum(value * value)
+    return weight * penalty[1] * jnp.sum(jnp.maximum(0.0, -value) ** 3)
 
 
 def _family_masks(flat, spec, data):
