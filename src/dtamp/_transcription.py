@@ -129,6 +129,10 @@ class ResidualFamily:
     #: and may return any value >= 0 on a satisfied one, so that a family can
     #: skip rows it can bound away from contact (collision broad phase).
     batch_residual: Callable[..., jax.Array] | None = None
+    #: In a bounded cost evaluation (the line search's trials), evaluate
+    #: this active-set family before the others, so that a trial it already
+    #: puts above the bound skips them (:func:`_cost_stages`).
+    screen_first: bool = False
     #: Tables the ``batch_residual`` reads, each with the row of every
     #: instance ([I] ints): it is then called as ``batch_residual(locals,
     #: params, values)`` with ``values`` the tuple of gathered [I, D] rows.
@@ -342,9 +346,11 @@ class Problem:
             data, scatter, _ = packed.unpack(buffers)
             return _linearize_impl(spec, x, penalty, data, scatter, masks[0], size, nnz)
 
+        stages = _cost_stages(self.families, tables[1])
+
         def cost_kernel(x, penalty, near, bound, buffers):
             data, _, shared = packed.unpack(buffers)
-            return _cost_impl(spec, tables, x, penalty, near, bound, data, shared)
+            return _cost_impl(spec, tables, stages, x, penalty, near, bound, data, shared)
 
         def near_kernel(x, buffers, masks):
             return _near_impl(spec, modelled, x, packed.unpack(buffers)[0], masks[1])
@@ -526,6 +532,7 @@ class Problem:
                     fam.kind,
                     fam.key,
                     fam.active_fraction,
+                    fam.screen_first,
                     fam.batch_residual is not None,
                     tuple((t.key, rows.shape) for t, rows in fam.shared),
                     tuple(idx.shape),
@@ -827,66 +834,78 @@ def _linearize_impl(spec, x, penalty, data, scatter, violated, size, nnz):
     return jnp.concatenate([cost[None], jnp.stack(raw), grad, hess])
 
 
-def _cost_impl(spec, tables, x, penalty, near, bound, data, shared):
+def _cost_impl(spec, tables, stages, x, penalty, near, bound, data, shared):
     """[total, objective part, 1 if partly evaluated] and the active-set families' violated and near instances.
 
-    The families outside the active set come first. When they already sum to
-    more than ``bound``, the active-set families (the collision ones, most
-    of a cost evaluation) are skipped, and the total is that partial sum. The
-    parts are added in family order either way: rounding is monotone, so a
-    partial sum of these non-negative parts never exceeds the whole, and a
-    complete total is bitwise what it was without the bound.
+    The families are evaluated stage by stage (``stages``, per family, see
+    :func:`_cost_stages`). After each stage but the last, when the parts so
+    far already sum to more than ``bound``, the later stages (the collision
+    families, most of a cost evaluation) are skipped, and the total is that
+    partial sum. The parts are added in family order either way: rounding is
+    monotone, so a partial sum of these non-negative parts never exceeds the
+    whole, and a complete total is bitwise what it was without the bound.
     """
     functions, reads = tables
     table_data, family_rows = shared
-    # The families outside the active set that read no shared table first.
-    parts: list[Any] = [None] * len(spec)
-    objective = jnp.zeros(())
-    for k, ((_, kind, _, capacity, _, batch), (idx, params, weight), read) in enumerate(
-        zip(spec, data, reads, strict=True)
-    ):
-        if not capacity and not read:
-            parts[k] = _family_cost(kind, weight, penalty, batch(x[idx], params))
-            if kind == "objective":
-                objective = objective + parts[k]
-    partial = jnp.zeros(())
-    for part in parts:
-        if part is not None:
-            partial = partial + part
+    order = sorted(set(stages))
     instances = sum(idx.shape[0] for (_, _, _, capacity, _, _), (idx, _, _) in zip(spec, data, strict=True) if capacity)
 
-    def complete(_):
-        later_objective: list[Any] = []
-        values = [jax.vmap(fn)(x[idx], params) for fn, (idx, params) in zip(functions, table_data, strict=True)]
+    def ordered_sum(parts):
         total = jnp.zeros(())
-        violated, close = [], []
-        for k, ((_, kind, _, capacity, _, batch), (idx, params, weight), read, rows) in enumerate(
-            zip(spec, data, reads, family_rows, strict=True)
-        ):
-            part = parts[k]
-            if part is None:
-                if read:
-                    value = batch(x[idx], params, tuple(values[t][r] for t, r in zip(read, rows, strict=True)))
-                else:
-                    value = batch(x[idx], params)
-                if capacity:
-                    # A non-finite row counts as violated, so that it reaches the cost.
-                    violated.append(jnp.any(~(value >= 0.0), axis=1))
-                    close.append(jnp.any(_near_mask(value, near), axis=1))
-                part = _family_cost(kind, weight, penalty, value)
-                if kind == "objective":
-                    later_objective.append(part)
-            total = total + part
-        masks = jnp.stack([jnp.concatenate(violated), jnp.concatenate(close)]) if violated else jnp.zeros((2, 0), bool)
-        return jnp.stack([total, sum(later_objective, objective), jnp.zeros(())]), masks
+        for part in parts:
+            if part is not None:
+                total = total + part
+        return total
 
-    def exceeded(_):
-        return jnp.stack([partial, jnp.full((), jnp.nan), jnp.ones(())]), jnp.zeros((2, instances), bool)
+    def evaluate(position, parts, masks, values):
+        stage = order[position]
+        members = [k for k in range(len(spec)) if stages[k] == stage]
+        if values is None and any(reads[k] for k in members):
+            values = [jax.vmap(fn)(x[idx], params) for fn, (idx, params) in zip(functions, table_data, strict=True)]
+        parts, masks = list(parts), dict(masks)
+        for k in members:
+            (_, kind, _, capacity, _, batch), (idx, params, weight) = spec[k], data[k]
+            if reads[k]:
+                rows = family_rows[k]
+                value = batch(x[idx], params, tuple(values[t][r] for t, r in zip(reads[k], rows, strict=True)))
+            else:
+                value = batch(x[idx], params)
+            if capacity:
+                # A non-finite row counts as violated, so that it reaches the cost.
+                masks[k] = (jnp.any(~(value >= 0.0), axis=1), jnp.any(_near_mask(value, near), axis=1))
+            parts[k] = _family_cost(kind, weight, penalty, value)
+        if position + 1 == len(order):
+            objective = ordered_sum(part if s[1] == "objective" else None for part, s in zip(parts, spec, strict=True))
+            mask = [masks[k] for k in sorted(masks)]
+            stacked = (
+                jnp.stack([jnp.concatenate([m[0] for m in mask]), jnp.concatenate([m[1] for m in mask])])
+                if mask
+                else jnp.zeros((2, 0), bool)
+            )
+            return jnp.stack([ordered_sum(parts), objective, jnp.zeros(())]), stacked
+        partial = ordered_sum(parts)
 
-    if not instances:
-        return complete(None)
+        def exceeded(_):
+            return jnp.stack([partial, jnp.full((), jnp.nan), jnp.ones(())]), jnp.zeros((2, instances), bool)
+
+        return jax.lax.cond(partial > bound, exceeded, lambda _: evaluate(position + 1, parts, masks, values), None)
+
     # Cost, objective and the flag in one array: one transfer to the host.
-    return jax.lax.cond(partial > bound, exceeded, complete, None)
+    return evaluate(0, [None] * len(spec), {}, None)
+
+
+def _cost_stages(families: Sequence[ResidualFamily], reads: Sequence[tuple[int, ...]]) -> tuple[int, ...]:
+    """Per family, its stage in a bounded cost evaluation (:func:`_cost_impl`).
+
+    0: outside the active set and reading no shared table (cheap: everything
+    but the robots' collision families); 1: ``ResidualFamily.screen_first``
+    (the robots against obstacles and the floor, which most of the steps the
+    line search rejects run into); 2: the rest.
+    """
+    return tuple(
+        0 if not _active_capacity(f) and not read else 1 if f.screen_first else 2
+        for f, read in zip(families, reads, strict=True)
+    )
 
 
 def _family_cost(kind, weight, penalty, value):

@@ -700,6 +700,7 @@ class _Builder:
         segments: list[int] | None = None,
         switch_weights: int = 0,
         active_set: bool = True,
+        screen_first: bool = False,
     ) -> list[ResidualFamily]:
         if not len(pairs):
             return []
@@ -736,6 +737,7 @@ class _Builder:
                 # resting object touches its surface: no active set for them.
                 active_fraction=ACTIVE_FRACTION if active_set else None,
                 near_model=True,
+                screen_first=screen_first,
                 shared=tuple((self.robot_table(i), np.array(r)) for i, r in zip(robots, rows, strict=True))
                 if active_set
                 else (),
@@ -787,6 +789,9 @@ class _Builder:
             robot.name,
             key=("environment", _model_key(robot.model), tuple(chosen), floor_prims),
             params={"mount": robot.mount.matrix(), **self._obstacle_params()},
+            # Most trial steps the line search rejects run a robot into an
+            # obstacle or the floor (docs/method.md, "Trials rejected early").
+            screen_first=True,
         )
 
     def _floor_primitives(self, i: int) -> tuple[Prim, ...]:
