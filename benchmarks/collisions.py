@@ -12,10 +12,13 @@ the problem with collisions on and off, compile, then time
 * ``solve_s``, ``iterations``, ``status``: a steady-state solve (after a
   first solve that compiles), and ``per_iteration_ms`` = solve_s / iterations;
 * inside that solve, every call timed: ``solve_linearizations`` and
-  ``solve_cost_evaluations`` (the line search's trials), their mean and
-  largest times (``solve_linearize_ms``, ``solve_linearize_max_ms``,
-  ``solve_cost_ms``), so that the iterates with many pairs in contact
-  count as often as the solve meets them.
+  ``solve_cost_evaluations`` (the line search's trials, plus the solver's
+  evaluations at the start and end of the solve, and a linearization's own
+  one at a point the cost was not evaluated at, which is then also inside
+  that linearization's time), their mean and largest times
+  (``solve_linearize_ms``, ``solve_linearize_max_ms``, ``solve_cost_ms``),
+  so that the iterates with many pairs in contact count as often as the
+  solve meets them.
 
 Run by hand, not in CI: ``python benchmarks/collisions.py [SCENE ...] [--set KEY=VALUE ...]``.
 Writes ``benchmarks/collisions.json`` (only without ``--set``, which changes
@@ -67,9 +70,11 @@ def measure(path: str, collisions: bool, overrides: list[str]) -> dict:
     names = {"linearize": "linearize", "linearize_with_near_rows": "linearize", "cost": "cost"}
     for name, kind in names.items():
         timer(name, kind)
-    result = dtamp.solve(scene, problem=problem)
-    for name in names:
-        delattr(problem, name)
+    try:
+        result = dtamp.solve(scene, problem=problem)
+    finally:
+        for name in names:
+            delattr(problem, name)
     report = result.report
 
     def mean_ms(fn, point) -> float:

@@ -13,6 +13,7 @@ import numpy as np
 import pytest
 
 import dtamp
+from dtamp import _transcription as transcription
 from dtamp._collision import (
     BOX_SMOOTHING,
     box_box_distance,
@@ -340,7 +341,11 @@ def test_active_set_linearization_equals_the_full_one(monkeypatch):
     bound above it otherwise.
     """
     scene = dtamp.load_scene(REPO / "scenes" / "paper" / "chain_1.yaml")
+    # chain_1's families have 8-17 rows: blocks of 4 rows take J^T J's
+    # violated-row path, with several blocks and a padded last one.
+    monkeypatch.setattr(transcription, "ROW_BLOCK", 4)
     active = dtamp.build_problem(scene)
+    assert max(active._rows_per_instance[id(f)] for f in active.families if f.active_fraction) >= 8
     monkeypatch.setattr(collision_terms, "ACTIVE_FRACTION", None)
     full = dtamp.build_problem(scene)
     assert any(f.active_fraction for f in active.families)
@@ -348,6 +353,7 @@ def test_active_set_linearization_equals_the_full_one(monkeypatch):
     rng = np.random.default_rng(5)
     x0 = initial_guess(active)
     branches = set()
+    stopped_after_environment = False
     for scale in (0.01, 0.3, 1.0):
         x = x0 + rng.normal(0.0, scale, x0.size)
         violated = 0
@@ -359,14 +365,23 @@ def test_active_set_linearization_equals_the_full_one(monkeypatch):
                 if count:
                     branches.add(count <= np.ceil(fam.active_fraction * fam.instances))
         cost_f, grad_f, hess_f, viol_f = full.linearize(x, (1e3, 1e6))
-        # Bounded (the line search): complete below the bound, bitwise; a
-        # lower bound above it when the cheap families already exceed it.
+        # Bounded (the line search): complete below the bound; a lower bound
+        # above it when the families evaluated so far already exceed it.
         total, objective = active.cost(x, (1e3, 1e6))
+        full_total, full_objective = full.cost(x, (1e3, 1e6))
+        np.testing.assert_allclose([total, objective], [full_total, full_objective], rtol=1e-12)
         assert active.cost(x, (1e3, 1e6), bound=total) == (total, objective)
-        partial, no_objective = active.cost(x, (1e3, 1e6), bound=-1.0)
+        partial, no_objective = active.cost(x, (1e3, 1e6), bound=-1.0)  # stops after stage 0
         assert -1.0 < partial <= total and np.isnan(no_objective)
         if not violated:  # the skipped part is the collision families' (0 here)
             assert partial == total
+        # Past stage 0: it stops after the environment families or completes.
+        later, later_objective = active.cost(x, (1e3, 1e6), bound=partial)
+        if np.isnan(later_objective):
+            stopped_after_environment = True
+            assert partial < later <= total
+        else:
+            assert (later, later_objective) == (total, objective)
         # Last, a partial evaluation at x: its missing masks must not be reused.
         for last_cost_at, bound in ((x0, np.inf), (x, np.inf), (x, -1.0)):
             active.cost(last_cost_at, (1e3, 1e6), bound=bound)
@@ -376,6 +391,7 @@ def test_active_set_linearization_equals_the_full_one(monkeypatch):
             np.testing.assert_allclose(hess_a, hess_f, rtol=1e-10, atol=1e-10 * np.abs(hess_f).max())
             assert viol_a == pytest.approx(viol_f)
     assert branches == {True, False}
+    assert stopped_after_environment
 
 
 def test_shared_robot_geometry_gives_the_same_cost():

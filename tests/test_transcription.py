@@ -225,20 +225,20 @@ def test_alternate_grasp_initialization_spreads_neighbours_along_the_block():
     assert delta[1 - cabinet.robot].min() > 0
 
 
-@pytest.mark.parametrize("violated_per_instance", [(0, 3, 16, 96), (40, 1, 0, 17)])
+@pytest.mark.parametrize("violated_per_instance", [(0, 3, 16, 100), (40, 1, 0, 17)])
 def test_violated_row_blocks_sum_exactly_the_violated_rows(violated_per_instance):
-    """J^T J over the violated rows, ROW_BLOCK at a time: one block, several, none."""
+    """J^T J over the violated rows, ROW_BLOCK at a time: one block, several, the padded last one, none."""
     from dtamp._transcription import ROW_BLOCK, _violated_row_blocks
 
     rng = np.random.default_rng(3)
-    rows, width = 96, 7
+    rows, width = 100, 7  # not a multiple of ROW_BLOCK: the last block is padded
     jac = rng.normal(size=(len(violated_per_instance), rows, width))
     violated = np.zeros((len(violated_per_instance), rows), dtype=bool)
     for i, count in enumerate(violated_per_instance):
         violated[i, rng.choice(rows, size=count, replace=False)] = True
-    # Satisfied rows of the cubic penalty have zero Jacobian rows.
-    jac = np.where(violated[:, :, None], jac, 0.0)
     assert max(violated_per_instance) > ROW_BLOCK  # more than one block
+    # The satisfied rows are not zero here: they must be left out, not merely add nothing.
     blocks = jax.jit(_violated_row_blocks)(jnp.asarray(jac), jnp.asarray(violated))
-    expected = np.einsum("iml,imk->ilk", jac, jac)
+    kept = np.where(violated[:, :, None], jac, 0.0)
+    expected = np.einsum("iml,imk->ilk", kept, kept)
     np.testing.assert_allclose(np.asarray(blocks), expected, rtol=1e-13, atol=1e-13)

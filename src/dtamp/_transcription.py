@@ -129,14 +129,14 @@ class ResidualFamily:
     #: and may return any value >= 0 on a satisfied one, so that a family can
     #: skip rows it can bound away from contact (collision broad phase).
     batch_residual: Callable[..., jax.Array] | None = None
-    #: In a bounded cost evaluation (the line search's trials), evaluate
-    #: this active-set family before the others, so that a trial it already
-    #: puts above the bound skips them (:func:`_cost_stages`).
-    screen_first: bool = False
     #: Tables the ``batch_residual`` reads, each with the row of every
     #: instance ([I] ints): it is then called as ``batch_residual(locals,
     #: params, values)`` with ``values`` the tuple of gathered [I, D] rows.
     shared: tuple[tuple[SharedTable, np.ndarray], ...] = ()
+    #: In a bounded cost evaluation (the line search's trials), evaluate
+    #: this active-set family before the others, so that a trial it already
+    #: puts above the bound skips them (:func:`_cost_stages`).
+    screen_first: bool = False
 
     @property
     def instances(self) -> int:
@@ -330,6 +330,11 @@ class Problem:
         self.context = context
         self.layout = context.layout
         self.families = tuple(f for f in families if f.instances > 0)
+        for f in self.families:
+            # A least-squares weight; a bounded cost (the line search) also
+            # relies on every family's part being non-negative.
+            if not f.weight >= 0.0:
+                raise ValueError(f"residual family {f.name!r}: weight {f.weight} must be >= 0")
         self.size = self.layout.size
         self._analyse()
         # The kernels take the constant arrays packed (_packed.py): one buffer per dtype.
@@ -523,6 +528,7 @@ class Problem:
             self.size,
             self.hessian_nnz,
             self._table_shapes,
+            ROW_BLOCK,
         ]
         for fam, (idx, params, _) in zip(self.families, self._data, strict=True):
             leaves = [(tuple(a.shape), str(a.dtype)) for a in jax.tree_util.tree_leaves(params)]
@@ -568,10 +574,12 @@ class Problem:
         ``near``: also note the active-set families' instances with a row
         below ``near``, for :meth:`linearize_with_near_rows` at this point.
         ``bound``: for a caller that only needs to know whether the cost
-        exceeds it (the line search). When the families outside the active
-        set already sum to more, the active-set (collision) families are not
-        evaluated, and the result is that partial sum, a lower bound of the
-        cost above ``bound``, with a NaN objective.
+        exceeds it (the line search). The families are evaluated in stages
+        (:func:`_cost_stages`: those outside the active set, then the
+        ``screen_first`` ones, then the rest); when the families evaluated so
+        far already sum to more, the later stages are skipped, and the result
+        is that partial sum, a lower bound of the cost above ``bound``, with a
+        NaN objective.
         """
         x = np.asarray(x, dtype=np.float64)
         costs, masks = self._cost(
@@ -842,8 +850,9 @@ def _cost_impl(spec, tables, stages, x, penalty, near, bound, data, shared):
     far already sum to more than ``bound``, the later stages (the collision
     families, most of a cost evaluation) are skipped, and the total is that
     partial sum. The parts are added in family order either way: rounding is
-    monotone, so a partial sum of these non-negative parts never exceeds the
-    whole, and a complete total is bitwise what it was without the bound.
+    monotone, so a partial sum of these non-negative parts (weights >= 0 are
+    checked when the problem is built) never exceeds the whole, and the
+    complete total is the sum it was without the bound.
     """
     functions, reads = tables
     table_data, family_rows = shared
