@@ -801,8 +801,7 @@ def _active_set_terms(
         r, jac = jnp.where(valid, r, 0.0), jnp.where(valid[:, :, None], jac, 0.0)
         # Satisfied instances add no violation, so the largest is among these.
         worst = jnp.maximum(worst, jnp.max(jnp.where(valid, jnp.maximum(0.0, -chunk_value), 0.0)))
-        # A non-finite row counts as violated, as in the cost evaluation.
-        rows = valid & ~(chunk_value >= 0.0)
+        rows = valid & _violated_mask(chunk_value)
         # Each active instance is a run of its own, with its run's targets.
         part, grad, hess = _accumulate((chunk_value, r, jac), grad, hess, idx[active], target[active // run], rows)
         return c + 1, cost + part, worst, grad, hess
@@ -880,8 +879,7 @@ def _cost_impl(spec, tables, stages, x, penalty, near, bound, data, shared):
             else:
                 value = batch(x[idx], params)
             if capacity:
-                # A non-finite row counts as violated, so that it reaches the cost.
-                masks[k] = (jnp.any(~(value >= 0.0), axis=1), jnp.any(_near_mask(value, near), axis=1))
+                masks[k] = (jnp.any(_violated_mask(value), axis=1), jnp.any(_near_mask(value, near), axis=1))
             parts[k] = _family_cost(kind, weight, penalty, value)
         if position + 1 == len(order):
             objective = ordered_sum(part if s[1] == "objective" else None for part, s in zip(parts, spec, strict=True))
@@ -934,6 +932,15 @@ def _family_masks(flat, spec, data):
             parts.append(flat[offset : offset + idx.shape[0]])
             offset += idx.shape[0]
     return iter(parts)
+
+
+def _violated_mask(value):
+    """Rows below 0; a non-finite row counts as violated, so that it reaches the cost.
+
+    The cost evaluation's violated instances and the linearization's
+    violated rows (:func:`_violated_row_blocks`) are both this.
+    """
+    return ~(value >= 0.0)
 
 
 def _near_mask(value, near):
