@@ -874,6 +874,7 @@ def _cost_impl(spec, tables, stages, x, penalty, near, bound, data, shared):
         for k in members:
             (_, kind, _, capacity, _, batch), (idx, params, weight) = spec[k], data[k]
             if reads[k]:
+                assert values is not None  # computed above for the first stage that reads them
                 rows = family_rows[k]
                 value = batch(x[idx], params, tuple(values[t][r] for t, r in zip(reads[k], rows, strict=True)))
             else:
