@@ -1,7 +1,7 @@
 """Robustness of the paper scenes to small changes.
 
-Run by hand: ``python benchmarks/robustness.py [chains] [va] [--set KEY=VALUE ...]``
-(both parts by default; ``--set`` changes a scene field of every variant,
+Run by hand: ``python benchmarks/robustness.py [chains] [va] [fig4] [--set KEY=VALUE ...]``
+(chains and va by default; ``--set`` changes a scene field of every variant,
 e.g. ``--set solver.step_model=collision_cubic``).
 
 * chains: chain_2..chain_5 with T in {7, 8, 10, 11} s and with start and
@@ -11,6 +11,13 @@ e.g. ``--set solver.step_model=collision_cubic``).
   changed by +-0.1% and +-1% and the block's start moved 1 cm along x or y;
   a variant is solved when it converges with the paper's plan (wall: the UR5
   picks and hands over to the Kinova; no wall: the Kinova alone).
+* fig4: two_blocks.yaml as shipped and with either block's start and goal
+  moved 5 cm along y, or block_2's 10 cm along x (closer together or
+  further apart): each is solved, then continued from that solution with
+  ``objective.object_acceleration=1.0`` (Fig. 4), and also solved with
+  that objective from the scene's initialization. Reported: whether each
+  solve's time windows (pick and place times per block) differ from the
+  first solve's.
 """
 
 import dataclasses
@@ -49,6 +56,35 @@ def va_variants(scene):
         offset[axis] = delta
         moved = dataclasses.replace(block, start=Pose(block.start.position + offset, block.start.rotation))
         yield f"start {'xy'[axis]}{delta:+.2f}", scene.replace(objects=(moved,))
+
+
+def fig4_variants(scene):
+    yield "as shipped", scene
+    for j in (0, 1):
+        for dy in (-0.05, 0.05):
+            yield f"block_{j + 1} y{dy:+.2f}", scene.replace(objects=_moved(scene.objects, j, [0.0, dy, 0.0], 0.0))
+    for dx in (-0.1, 0.1):
+        # block_2's start and goal closer together (dx < 0) or further apart.
+        yield f"block_2 span{2 * dx:+.1f}", scene.replace(objects=_moved(scene.objects, 1, [-dx, 0.0, 0.0], 2 * dx))
+
+
+def _moved(objects, j, offset, widen):
+    """Objects with object j's start and goal moved by ``offset``, and its goal by ``widen`` more along x."""
+    block = objects[j]
+    moved = dataclasses.replace(
+        block,
+        start=Pose(block.start.position + offset, block.start.rotation),
+        goal=Pose(block.goal.position + offset + [widen, 0.0, 0.0], block.goal.rotation),
+    )
+    return tuple(moved if k == j else o for k, o in enumerate(objects))
+
+
+def _windows(result) -> tuple:
+    """Per object, the times of its picks and places."""
+    return tuple(
+        tuple((e.type, e.t) for e in result.events if e.object == obj.name and e.type in ("pick", "place"))
+        for obj in result.scene.objects
+    )
 
 
 def _paper_plan(result, with_wall: bool) -> bool:
@@ -100,16 +136,43 @@ def va() -> tuple[int, int]:
     return _sweep(["wall", "no_wall"], va_variants, lambda name, result: _paper_plan(result, name == "wall"))
 
 
+def _outcome(result, first) -> str:
+    same = "same windows" if _windows(result) == _windows(first) else f"other windows {_windows(result)}"
+    return f"{result.report.status}, {same}, objective {result.report.objective:.3f}"
+
+
+def fig4() -> tuple[int, int]:
+    """Variants whose continuation with f_a changed the time windows, of those whose first solve converged."""
+    changed = total = 0
+    base = dtamp.load_scene(ROOT / "scenes" / "paper" / "two_blocks.yaml", overrides=OVERRIDES)
+    for label, scene in fig4_variants(base):
+        first = dtamp.solve(scene)
+        with_accelerations = scene.replace(objective=dataclasses.replace(scene.objective, object_acceleration=1.0))
+        continued = dtamp.solve(with_accelerations, initial=first.x)
+        scratch = dtamp.solve(with_accelerations)
+        if first.converged:
+            total += 1
+            changed += continued.converged and _windows(continued) != _windows(first)
+
+        print(
+            f"{label:15s} first {first.report.status} {_windows(first)}; "
+            f"continued: {_outcome(continued, first)}; from the start: {_outcome(scratch, first)}",
+            flush=True,
+        )
+    return changed, total
+
+
 def main(argv: list[str]) -> None:
-    parts = {"chains": chains, "va": va}
+    parts = {"chains": chains, "va": va, "fig4": fig4}
     from _common import pop_overrides
 
     OVERRIDES.extend(pop_overrides(argv))
-    for part in argv or list(parts):
+    for part in argv or ["chains", "va"]:
         if part not in parts:
             sys.exit(f"unknown part {part!r}: choose from {', '.join(parts)}")
         solved, total = parts[part]()
-        print(f"{part}: {solved} of {total} variants solved", file=sys.stderr)
+        what = "with windows changed by the continuation" if part == "fig4" else "solved"
+        print(f"{part}: {solved} of {total} variants {what}", file=sys.stderr)
 
 
 if __name__ == "__main__":

@@ -51,7 +51,7 @@ def test_weight_rate_limits_slow_the_handover(solved):
 
 
 def test_warm_start_continues_with_object_accelerations(solved, tmp_path, capsys):
-    """Fig. 4: solve, then continue from result.json with f_a(p_j) added to the objective."""
+    """Fig. 4: solve, then continue from result.json with f_a(p_j) added: block_2's window grows."""
     first, folder = solved("two_blocks")
     assert first.converged
     assert check_result(folder).ok
@@ -79,11 +79,23 @@ def test_warm_start_continues_with_object_accelerations(solved, tmp_path, capsys
     assert second["converged"] and check_result(out).ok
     # Continuing from a converged solution takes far fewer iterations than the first solve.
     assert second["solver"]["iterations"] < first.report.iterations
+    # The schedule follows the objective: block_2, the block that moved fastest, is
+    # picked a segment earlier and carried over three segments instead of two.
+    before, after = _event_windows(_load(folder)), _event_windows(second)
+    assert after["block_1"] == before["block_1"]
+    assert after["block_2"][0] < before["block_2"][0] and after["block_2"][1] == before["block_2"][1]
     # The new term does its work: both blocks accelerate less than in the first solution.
     for k in (0, 1):
-        before = _acceleration_integral(_load(folder), k)
-        after = _acceleration_integral(second, k)
-        assert after < 0.95 * before, (k, before, after)
+        before_k = _acceleration_integral(_load(folder), k)
+        after_k = _acceleration_integral(second, k)
+        assert after_k < 0.95 * before_k, (k, before_k, after_k)
+
+
+def _event_windows(data: dict) -> dict[str, tuple[float, float]]:
+    """Per object of a result.json, the times of its pick and of its place."""
+    picks = {e["object"]: e["t"] for e in data["events"] if e["type"] == "pick"}
+    places = {e["object"]: e["t"] for e in data["events"] if e["type"] == "place"}
+    return {name: (picks[name], places[name]) for name in picks}
 
 
 def _windows(result: dtamp.Result) -> dict[str, tuple[float, float]]:
@@ -93,24 +105,24 @@ def _windows(result: dtamp.Result) -> dict[str, tuple[float, float]]:
 
 
 def test_object_accelerations_in_the_objective_change_the_schedule(solved):
-    """Fig. 4: with f_a(p_j) in the objective from the start, block_2 gets a longer window.
+    """Fig. 4: continued from the first solution or solved from the scene's initialization, the plan with
+    f_a(p_j) gives block_2 the longer window; both reach the same plan, the continuation in fewer iterations.
 
-    Continued from the first solution (the test above) the windows stay where
-    they were; solved with the new objective they differ, and the plan found
-    is better for that objective than the continuation's.
+    Only in some geometries does the continuation leave the first schedule
+    (docs/experiments.md, ``benchmarks/robustness.py fig4``); this scene is one.
     """
     first, _ = solved("two_blocks")
     scene = dtamp.load_scene(SCENES / "paper" / "two_blocks.yaml", overrides=["objective.object_acceleration=1.0"])
-    with_accelerations = dtamp.solve(scene)
-    assert with_accelerations.converged
-    before, after = _windows(first), _windows(with_accelerations)
-    assert set(before) == set(after) == {"block_1", "block_2"}
-    assert before != after, before
-    # The block that moved fastest gets more time: its window grows.
+    from_start = dtamp.solve(scene)
+    continued = dtamp.solve(scene, initial=first.x, problem=from_start.problem)
+    assert from_start.converged and continued.converged
+    before = _windows(first)
+    assert set(before) == {"block_1", "block_2"}
+    assert _windows(continued) == _windows(from_start) != before
+    after = _windows(continued)
     assert after["block_2"][1] - after["block_2"][0] > before["block_2"][1] - before["block_2"][0]
-    continued = dtamp.solve(scene, initial=first.x, problem=with_accelerations.problem)
-    assert continued.converged and _windows(continued) == before
-    assert with_accelerations.report.objective < 0.8 * continued.report.objective
+    np.testing.assert_allclose(continued.report.objective, from_start.report.objective, rtol=0.01)
+    assert continued.report.iterations < from_start.report.iterations
 
 
 def _acceleration_integral(data, obj: int) -> float:
