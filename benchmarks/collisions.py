@@ -9,9 +9,12 @@ the problem with collisions on and off, compile, then time
   solver, the cost was evaluated at that point first, and the collision
   families' violated sample times come from it;
 * ``cost_ms``: one cost evaluation (the line search), mean of 20;
-* ``solve_s``, ``iterations``, ``status``: a steady-state solve (after a
-  first solve that compiles), and ``per_iteration_ms`` = solve_s / iterations;
-* inside that solve, every call timed: ``solve_linearizations`` and
+* ``solve_s``, ``iterations``, ``status``: steady-state solves (after a
+  first solve that compiles), ``REPEAT`` of them (``--repeat N``): their
+  median, with ``solve_min_s``, ``solve_max_s`` and every time in
+  ``solve_times_s``, since this machine's speed swings by a third within
+  minutes; ``per_iteration_ms`` = median solve_s / iterations;
+* inside one more steady solve, every call timed: ``solve_linearizations`` and
   ``solve_cost_evaluations`` (the line search's trials, plus the solver's
   evaluations at the start and end of the solve, and a linearization's own
   one at a point the cost was not evaluated at, which is then also inside
@@ -20,7 +23,7 @@ the problem with collisions on and off, compile, then time
   so that the iterates with many pairs in contact count as often as the
   solve meets them.
 
-Run by hand, not in CI: ``python benchmarks/collisions.py [SCENE ...] [--set KEY=VALUE ...]``.
+Run by hand, not in CI: ``python benchmarks/collisions.py [SCENE ...] [--repeat N] [--set KEY=VALUE ...]``.
 Writes ``benchmarks/collisions.json`` (only without ``--set``, which changes
 a scene field of every solve, e.g. ``--set solver.step_model=collision_cubic``).
 """
@@ -35,9 +38,11 @@ from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
 DEFAULT = ["scenes/paper/chain_5.yaml", "scenes/paper/wall.yaml", "scenes/paper/no_wall.yaml"]
+#: Steady solves timed per scene and setting (the median is reported).
+REPEAT = 5
 
 
-def measure(path: str, collisions: bool, overrides: list[str]) -> dict:
+def measure(path: str, collisions: bool, overrides: list[str], repeat: int = REPEAT) -> dict:
     import numpy as np
 
     import dtamp
@@ -53,6 +58,12 @@ def measure(path: str, collisions: bool, overrides: list[str]) -> dict:
     x = initial_guess(problem)
     penalty = (scene.penalty.equality, scene.penalty.inequality)
     dtamp.solve(scene, problem=problem)
+    # Plain steady solves first: the timed one below wraps every call.
+    times = []
+    for _ in range(repeat):
+        steady = dtamp.solve(scene, problem=problem)
+        times.append(steady.report.solve_s)
+    solve_s = float(np.median(times))
     timed: dict[str, list[float]] = {"linearize": [], "cost": []}
 
     def timer(name: str, kind: str):
@@ -97,9 +108,12 @@ def measure(path: str, collisions: bool, overrides: list[str]) -> dict:
         "linearize_ms": round(linearize_ms, 2),
         "linearize_at_solution_ms": round(linearize_solution_ms, 2),
         "cost_ms": round(cost_ms, 2),
-        "solve_s": round(report.solve_s, 3),
+        "solve_s": round(solve_s, 3),
+        "solve_min_s": round(min(times), 3),
+        "solve_max_s": round(max(times), 3),
+        "solve_times_s": [round(t, 3) for t in times],
         "iterations": report.iterations,
-        "per_iteration_ms": round(1000 * report.solve_s / max(report.iterations, 1), 2),
+        "per_iteration_ms": round(1000 * solve_s / max(report.iterations, 1), 2),
         "solve_linearizations": len(timed["linearize"]),
         "solve_linearize_ms": round(float(np.mean(timed["linearize"])), 2),
         "solve_linearize_max_ms": round(float(np.max(timed["linearize"])), 2),
@@ -117,17 +131,25 @@ def main() -> None:
 
     argv = sys.argv[1:]
     overrides = pop_overrides(argv)
+    repeat = REPEAT
+    if "--repeat" in argv:
+        at = argv.index("--repeat")
+        repeat = int(argv[at + 1])
+        del argv[at : at + 2]
+    if repeat < 1:
+        raise SystemExit("--repeat must be at least 1")
     scenes = argv or DEFAULT
     rows = []
     for path in scenes:
         for collisions in (False, True):
-            row = measure(path, collisions, overrides)
+            row = measure(path, collisions, overrides, repeat)
             rows.append(row)
             print(
                 f"{path:32s} collisions {'on ' if collisions else 'off'} rows {row['rows']:6d} "
                 f"linearize {row['linearize_ms']:7.2f} / {row['linearize_at_solution_ms']:7.2f} ms  "
                 f"cost {row['cost_ms']:6.2f} ms  "
-                f"solve {row['solve_s']:6.2f} s  {row['iterations']:4d} it  {row['per_iteration_ms']:6.1f} ms/it  "
+                f"solve {row['solve_s']:6.2f} s ({row['solve_min_s']:.2f}-{row['solve_max_s']:.2f}, {repeat} solves)  "
+                f"{row['iterations']:4d} it  {row['per_iteration_ms']:6.1f} ms/it  "
                 f"{row['status']}; in the solve: {row['solve_linearizations']} linearizations "
                 f"{row['solve_linearize_ms']:.2f} ms (at most {row['solve_linearize_max_ms']:.2f}), "
                 f"{row['solve_cost_evaluations']} costs {row['solve_cost_ms']:.2f} ms",
