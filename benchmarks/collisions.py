@@ -9,11 +9,12 @@ the problem with collisions on and off, compile, then time
   solver, the cost was evaluated at that point first, and the collision
   families' violated sample times come from it;
 * ``cost_ms``: one cost evaluation (the line search), mean of 20;
-* ``solve_s``, ``iterations``, ``status``: steady-state solves (after a
-  first solve that compiles), ``REPEAT`` of them (``--repeat N``): their
-  median, with ``solve_min_s``, ``solve_max_s`` and every time in
-  ``solve_times_s``, since this machine's speed swings by a third within
-  minutes; ``per_iteration_ms`` = median solve_s / iterations;
+* ``solve_s``: steady-state solves (after a first solve that compiles),
+  ``REPEAT`` of them (``--repeat N``): their median, with ``solve_min_s``,
+  ``solve_max_s`` and every time in ``solve_times_s``, since this machine's
+  speed swings by a third within minutes; ``iterations`` and ``status`` (the
+  same in every solve, checked); ``per_iteration_ms`` = median solve_s /
+  iterations;
 * inside one more steady solve, every call timed: ``solve_linearizations`` and
   ``solve_cost_evaluations`` (the line search's trials, plus the solver's
   evaluations at the start and end of the solve, and a linearization's own
@@ -59,10 +60,11 @@ def measure(path: str, collisions: bool, overrides: list[str], repeat: int = REP
     penalty = (scene.penalty.equality, scene.penalty.inequality)
     dtamp.solve(scene, problem=problem)
     # Plain steady solves first: the timed one below wraps every call.
-    times = []
+    times, paths = [], set()
     for _ in range(repeat):
         steady = dtamp.solve(scene, problem=problem)
         times.append(steady.report.solve_s)
+        paths.add((steady.report.iterations, steady.report.status))
     solve_s = float(np.median(times))
     timed: dict[str, list[float]] = {"linearize": [], "cost": []}
 
@@ -87,6 +89,9 @@ def measure(path: str, collisions: bool, overrides: list[str], repeat: int = REP
         for name in names:
             delattr(problem, name)
     report = result.report
+    paths.add((report.iterations, report.status))
+    if len(paths) > 1:
+        raise SystemExit(f"{path}: the steady solves differ (iterations, status): {sorted(paths)}")
 
     def mean_ms(fn, point) -> float:
         start = time.perf_counter()
@@ -134,10 +139,11 @@ def main() -> None:
     repeat = REPEAT
     if "--repeat" in argv:
         at = argv.index("--repeat")
-        repeat = int(argv[at + 1])
+        value = argv[at + 1] if at + 1 < len(argv) else ""
+        if not value.isdigit() or int(value) < 1:
+            raise SystemExit(f"--repeat: expected a whole number of solves >= 1, got {value!r}")
+        repeat = int(value)
         del argv[at : at + 2]
-    if repeat < 1:
-        raise SystemExit("--repeat must be at least 1")
     scenes = argv or DEFAULT
     rows = []
     for path in scenes:

@@ -12,8 +12,9 @@ e.g. ``--set solver.step_model=collision_cubic``).
   a variant is solved when it converges with the paper's plan (wall: the UR5
   picks and hands over to the Kinova; no wall: the Kinova alone).
 * fig4: two_blocks.yaml as shipped and with either block's start and goal
-  moved 5 cm along y, or block_2's 10 cm along x (closer together or
-  further apart): each is solved, then continued from that solution with
+  moved 5 cm along y, or block_2's start and goal each moved 10 cm along x
+  towards or away from each other (its travel 20 cm shorter or longer):
+  each is solved, then continued from that solution with
   ``objective.object_acceleration=1.0`` (Fig. 4), and also solved with
   that objective from the scene's initialization. Reported: whether each
   solve's time windows (pick and place times per block) differ from the
