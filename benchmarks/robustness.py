@@ -37,14 +37,8 @@ ROOT = Path(__file__).resolve().parents[1]
 def chain_variants(scene):
     for horizon in (7.0, 8.0, 10.0, 11.0):
         yield f"T={horizon:g}", scene.replace(horizon=horizon)
-    block = scene.objects[0]
     for dy in (-0.05, 0.05):
-        moved = dataclasses.replace(
-            block,
-            start=Pose(block.start.position + [0, dy, 0], block.start.rotation),
-            goal=Pose(block.goal.position + [0, dy, 0], block.goal.rotation),
-        )
-        yield f"y{dy:+.2f}", scene.replace(objects=(moved,))
+        yield f"y{dy:+.2f}", scene.replace(objects=_moved(scene.objects, 0, [0.0, dy, 0.0], 0.0))
 
 
 def va_variants(scene):
@@ -164,16 +158,21 @@ def fig4() -> tuple[int, int]:
 
 
 def main(argv: list[str]) -> None:
-    parts = {"chains": chains, "va": va, "fig4": fig4}
+    # Each part counts its variants that meet its criterion, named here.
+    parts = {
+        "chains": (chains, "solved"),
+        "va": (va, "solved"),
+        "fig4": (fig4, "with windows changed by the continuation"),
+    }
     from _common import pop_overrides
 
     OVERRIDES.extend(pop_overrides(argv))
     for part in argv or ["chains", "va"]:
         if part not in parts:
             sys.exit(f"unknown part {part!r}: choose from {', '.join(parts)}")
-        solved, total = parts[part]()
-        what = "with windows changed by the continuation" if part == "fig4" else "solved"
-        print(f"{part}: {solved} of {total} variants {what}", file=sys.stderr)
+        run, criterion = parts[part]
+        met, total = run()
+        print(f"{part}: {met} of {total} variants {criterion}", file=sys.stderr)
 
 
 if __name__ == "__main__":

@@ -81,7 +81,7 @@ def test_warm_start_continues_with_object_accelerations(solved, tmp_path, capsys
     assert second["solver"]["iterations"] < first.report.iterations
     # The schedule follows the objective: block_2, the block that moved fastest, is
     # picked a segment earlier and carried over three segments instead of two.
-    before, after = _event_windows(_load(folder)), _event_windows(second)
+    before, after = _windows(_load(folder)["events"]), _windows(second["events"])
     assert after["block_1"] == before["block_1"]
     assert after["block_2"][0] < before["block_2"][0] and after["block_2"][1] == before["block_2"][1]
     # The new term does its work: both blocks accelerate less than in the first solution.
@@ -91,17 +91,15 @@ def test_warm_start_continues_with_object_accelerations(solved, tmp_path, capsys
         assert after_k < 0.95 * before_k, (k, before_k, after_k)
 
 
-def _event_windows(data: dict) -> dict[str, tuple[float, float]]:
-    """Per object of a result.json, the times of its pick and of its place."""
-    picks = {e["object"]: e["t"] for e in data["events"] if e["type"] == "pick"}
-    places = {e["object"]: e["t"] for e in data["events"] if e["type"] == "place"}
+def _windows(events: list[dict]) -> dict[str, tuple[float, float]]:
+    """Per object, the times of its pick and of its place, from events in their result.json form."""
+    picks = {e["object"]: e["t"] for e in events if e["type"] == "pick"}
+    places = {e["object"]: e["t"] for e in events if e["type"] == "place"}
     return {name: (picks[name], places[name]) for name in picks}
 
 
-def _windows(result: dtamp.Result) -> dict[str, tuple[float, float]]:
-    picks = {e.object: e.t for e in result.events if e.type == "pick"}
-    places = {e.object: e.t for e in result.events if e.type == "place"}
-    return {name: (picks[name], places[name]) for name in picks}
+def _result_windows(result: dtamp.Result) -> dict[str, tuple[float, float]]:
+    return _windows([e.to_dict() for e in result.events])
 
 
 def test_object_accelerations_in_the_objective_change_the_schedule(solved):
@@ -116,10 +114,10 @@ def test_object_accelerations_in_the_objective_change_the_schedule(solved):
     from_start = dtamp.solve(scene)
     continued = dtamp.solve(scene, initial=first.x, problem=from_start.problem)
     assert from_start.converged and continued.converged
-    before = _windows(first)
+    before = _result_windows(first)
     assert set(before) == {"block_1", "block_2"}
-    assert _windows(continued) == _windows(from_start) != before
-    after = _windows(continued)
+    assert _result_windows(continued) == _result_windows(from_start) != before
+    after = _result_windows(continued)
     assert after["block_2"][1] - after["block_2"][0] > before["block_2"][1] - before["block_2"][0]
     np.testing.assert_allclose(continued.report.objective, from_start.report.objective, rtol=0.01)
     assert continued.report.iterations < from_start.report.iterations
