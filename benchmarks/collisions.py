@@ -162,7 +162,14 @@ def main() -> None:
                 flush=True,
             )
     if not overrides:
-        out = {"machine": platform.platform(), "python": sys.version.split()[0], "rows": rows}
+        from dtamp._config import cpu_pool_threads
+
+        out = {
+            "machine": platform.platform(),
+            "python": sys.version.split()[0],
+            "xla_cpu_threads": cpu_pool_threads(),
+            "rows": rows,
+        }
         (ROOT / "benchmarks" / "collisions.json").write_text(json.dumps(out, indent=1))
 
 

@@ -1,4 +1,4 @@
-"""Process-wide JAX settings: float64, a persistent compilation cache, XLA CPU flags.
+"""Process-wide JAX settings: float64, a persistent compilation cache, XLA CPU flags and threads.
 
 The cache lives in ``$DTAMP_CACHE_DIR`` or else ``$XDG_CACHE_HOME/dtamp/jax``
 (``~/.cache/dtamp/jax``); set ``DTAMP_CACHE_DIR=off`` to disable it. JAX only
@@ -13,18 +13,39 @@ off through ``XLA_FLAGS`` before JAX starts its backend
 user set it; ``DTAMP_XLA_FLAGS=off`` adds none. Only jaxlib releases the
 flags were measured on get them: XLA aborts the process on a flag it does
 not know, and these are experimental.
+
+XLA runs a CPU kernel's operations on a thread pool with one thread per core
+the process may use. The solver's kernels are thousands of operations of a
+few microseconds each, and handing them between threads costs more than it
+gains: with one thread, steady solves of the V-A scenes, two_blocks.yaml
+and the demo measured 8-15% faster on this project's 2-core machine, chain_3
+and drawer.yaml even, chain_5 and three_blocks.yaml up to 23% and 16%
+slower (docs/method.md, "CPU threads"). So when JAX
+creates its CPU client, dtamp sizes that pool to :data:`CPU_THREADS_DEFAULT`
+threads (``DTAMP_CPU_THREADS``: a number, or ``auto`` for JAX's one per
+core). XLA reads the pool size from the creating thread's CPU affinity, so
+the client is created with that thread limited to the first cores allowed;
+the thread and every thread created meanwhile get the full affinity back,
+so nothing stays pinned. Like the flags, only for jaxlib releases where this
+was measured, on Linux, and only if the CPU backend has not started yet.
 """
 
 from __future__ import annotations
 
+import contextlib
 import os
+import warnings
+from collections.abc import Callable
 from pathlib import Path
+from typing import Any
 
 import jax
 
 #: XLA flags dtamp adds, and the jaxlib (major, minor) releases they are known to.
 XLA_CPU_FLAGS: dict[str, str] = {"xla_cpu_experimental_ynn_fusion_type": ""}
 XLA_FLAGS_RELEASES: tuple[tuple[int, int], ...] = ((0, 10),)
+#: Threads of XLA's CPU pool unless ``DTAMP_CPU_THREADS`` says otherwise.
+CPU_THREADS_DEFAULT = 1
 
 
 def cache_dir() -> Path | None:
@@ -71,17 +92,100 @@ def _jaxlib_version() -> str:
         return ""
 
 
+def cpu_threads(setting: str | None) -> int | None:
+    """The CPU pool size ``DTAMP_CPU_THREADS`` asks for; None: JAX's default (one thread per core).
+
+    A value that is not a positive integer (or ``auto``, ``0``, ``off``)
+    warns, naming the variable, and leaves JAX's default.
+    """
+    if setting is None:
+        return CPU_THREADS_DEFAULT
+    text = setting.strip().lower()
+    if text in ("", "0", "auto", "off", "none"):
+        return None
+    try:
+        threads = int(text)
+    except ValueError:
+        threads = 0
+    if threads < 1:
+        warnings.warn(
+            f"DTAMP_CPU_THREADS={setting!r}: expected a positive number of threads or 'auto'; using JAX's default",
+            stacklevel=2,
+        )
+        return None
+    return threads
+
+
+def _thread_ids() -> set[int]:
+    try:
+        return {int(name) for name in os.listdir("/proc/self/task")}
+    except OSError:
+        return set()
+
+
+def with_cpu_threads(factory: Callable[[], Any], threads: int) -> Callable[[], Any]:
+    """``factory`` (JAX's CPU client factory) creating a client whose pool has ``threads`` threads.
+
+    XLA sizes the pool from the CPU affinity of the thread that creates the
+    client: that thread is limited to the first ``threads`` allowed cores
+    while it does, then it and every thread created meanwhile get the full
+    affinity back.
+    """
+
+    def create() -> Any:
+        allowed = os.sched_getaffinity(0)
+        if threads >= len(allowed):
+            return factory()
+        before = _thread_ids()
+        os.sched_setaffinity(0, sorted(allowed)[:threads])
+        try:
+            return factory()
+        finally:
+            for thread in _thread_ids() - before:
+                with contextlib.suppress(OSError):
+                    os.sched_setaffinity(thread, allowed)
+            os.sched_setaffinity(0, allowed)
+
+    return create
+
+
+def cpu_pool_threads() -> int:
+    """Threads in XLA's CPU pool now (its threads are named ``tf_XLAEigen``; 0 before the backend starts)."""
+    count = 0
+    for thread in _thread_ids():
+        with contextlib.suppress(OSError):
+            count += Path(f"/proc/self/task/{thread}/comm").read_text().strip() == "tf_XLAEigen"
+    return count
+
+
+def _limit_cpu_threads(threads: int | None) -> bool:
+    """Wrap JAX's CPU client factory so that its pool has ``threads`` threads; whether it was done."""
+    if threads is None or not hasattr(os, "sched_setaffinity") or not flags_apply(_jaxlib_version()):
+        return False
+    from jax._src import xla_bridge
+
+    registration = getattr(xla_bridge, "_backend_factories", {}).get("cpu")
+    if registration is None or xla_bridge.backends_are_initialized():
+        return False
+    if getattr(registration.factory, "_dtamp_threads", None) is None:
+        wrapped = with_cpu_threads(registration.factory, threads)
+        wrapped._dtamp_threads = threads  # pyright: ignore[reportFunctionMemberAccess]
+        registration.factory = wrapped
+    return True
+
+
 def configure() -> None:
     """Apply the settings (idempotent).
 
-    The XLA flags take effect only if JAX has not started its CPU backend
-    yet (dtamp is imported before any JAX computation); otherwise they are
-    ignored, which costs speed, not results.
+    The XLA flags and the CPU pool size take effect only if JAX has not
+    started its CPU backend yet (dtamp is imported before any JAX
+    computation); otherwise they are ignored, which costs speed, not results.
     """
     flags = xla_flags(os.environ.get("XLA_FLAGS", ""), _jaxlib_version(), os.environ.get("DTAMP_XLA_FLAGS"))
     if flags:
         os.environ["XLA_FLAGS"] = flags
     jax.config.update("jax_enable_x64", True)
+    _limit_cpu_threads(cpu_threads(os.environ.get("DTAMP_CPU_THREADS")))
     folder = cache_dir()
     if folder is None:
         return
