@@ -6,7 +6,8 @@ alternately, ``--rounds`` times (default 2) per scene: a first solve that
 compiles or loads the kernels, then ``--repeat`` steady solves (default 3),
 their median. The iterations are checked to be the same in every process.
 
-Run by hand, not in CI: ``python benchmarks/threads.py [SCENE ...] [--rounds N] [--repeat N]``.
+Run by hand, not in CI: ``python benchmarks/threads.py [SCENE ...] [--rounds N] [--repeat N]``
+(scene paths relative to the repository root).
 Prints one line per process and a summary per scene; nothing is written.
 """
 
@@ -52,12 +53,10 @@ print(json.dumps({"threads": cpu_pool_threads(), "iterations": result.report.ite
 def measure(scene: str, setting: str, repeat: int) -> dict:
     env = {**os.environ, "DTAMP_CPU_THREADS": setting, "OPENBLAS_NUM_THREADS": "1"}
     done = subprocess.run(
-        [sys.executable, "-c", _CHILD, str(ROOT / scene), str(repeat)],
-        env=env,
-        capture_output=True,
-        text=True,
-        check=True,
+        [sys.executable, "-c", _CHILD, str(ROOT / scene), str(repeat)], env=env, capture_output=True, text=True
     )
+    if done.returncode != 0:
+        raise SystemExit(f"{scene} with DTAMP_CPU_THREADS={setting} failed:\n{done.stderr}")
     return json.loads(done.stdout.strip().splitlines()[-1])
 
 

@@ -14,6 +14,7 @@ from dtamp._config import (
     XLA_CPU_FLAGS,
     XLA_FLAGS_RELEASES,
     _jaxlib_version,
+    cpu_pool_thread_ids,
     cpu_pool_threads,
     cpu_threads,
     flags_apply,
@@ -103,3 +104,6 @@ def test_this_process_runs_xla_on_the_configured_cpu_threads():
     # Where the limit does not apply (another jaxlib release), JAX's default: one per core.
     expected = cores if threads is None or not flags_apply(_jaxlib_version()) else min(threads, cores)
     assert cpu_pool_threads() == expected
+    # Nothing stays pinned: the pool's threads may run on every core this thread may.
+    for thread in cpu_pool_thread_ids():
+        assert os.sched_getaffinity(thread) == os.sched_getaffinity(0)

@@ -15,15 +15,16 @@ flags were measured on get them: XLA aborts the process on a flag it does
 not know, and these are experimental.
 
 XLA runs a CPU kernel's operations on a thread pool with one thread per core
-the process may use. The solver's kernels are thousands of operations of a
+that the thread creating JAX's CPU client may use. The solver's kernels are thousands of operations of a
 few microseconds each, and handing them between threads costs more than it
-gains: with one thread, steady solves of the V-A scenes, two_blocks.yaml
-and the demo measured 8-15% faster on this project's 2-core machine, chain_3
-and drawer.yaml even, chain_5 and three_blocks.yaml up to 23% and 16%
-slower (docs/method.md, "CPU threads"). So when JAX
+gains: in the second of two rounds on this project's 2-core machine, steady
+solves of the V-A scenes, two_blocks.yaml and the demo were 8-15% faster
+with one thread, chain_3 and drawer.yaml even, chain_5 and three_blocks.yaml
+23% and 16% slower (in the first round chain_5 was 19% faster; the rounds
+differed by more than that: docs/method.md, "CPU threads"). So when JAX
 creates its CPU client, dtamp sizes that pool to :data:`CPU_THREADS_DEFAULT`
-threads (``DTAMP_CPU_THREADS``: a number, or ``auto`` for JAX's one per
-core). XLA reads the pool size from the creating thread's CPU affinity, so
+threads (``DTAMP_CPU_THREADS``: a number, at most one per core, or
+``auto`` for JAX's one per core). XLA reads the pool size from the creating thread's CPU affinity, so
 the client is created with that thread limited to the first cores allowed;
 the thread and every thread created meanwhile get the full affinity back,
 so nothing stays pinned. Like the flags, only for jaxlib releases where this
@@ -116,46 +117,69 @@ def cpu_threads(setting: str | None) -> int | None:
     return threads
 
 
-def _thread_ids() -> set[int]:
+def _thread_ids() -> set[int] | None:
+    """This process's thread ids, or None where ``/proc`` cannot tell."""
     try:
         return {int(name) for name in os.listdir("/proc/self/task")}
-    except OSError:
-        return set()
+    except (OSError, ValueError):
+        return None
 
 
 def with_cpu_threads(factory: Callable[[], Any], threads: int) -> Callable[[], Any]:
     """``factory`` (JAX's CPU client factory) creating a client whose pool has ``threads`` threads.
 
     XLA sizes the pool from the CPU affinity of the thread that creates the
-    client: that thread is limited to the first ``threads`` allowed cores
-    while it does, then it and every thread created meanwhile get the full
-    affinity back.
+    client: that thread is limited to the first ``threads`` cores it may use
+    while it does, then it and every thread started meanwhile (in this
+    process, by any thread) get that thread's affinity back. Where the
+    affinity or ``/proc`` cannot be read or set, the factory runs as it is:
+    the pool's size costs speed, a failed client would cost the backend.
     """
 
     def create() -> Any:
-        allowed = os.sched_getaffinity(0)
-        if threads >= len(allowed):
+        try:
+            allowed = os.sched_getaffinity(0)
+        except OSError:
             return factory()
         before = _thread_ids()
-        os.sched_setaffinity(0, sorted(allowed)[:threads])
+        if threads >= len(allowed) or before is None:
+            return factory()
+        try:
+            os.sched_setaffinity(0, sorted(allowed)[:threads])
+        except OSError:
+            return factory()
         try:
             return factory()
         finally:
-            for thread in _thread_ids() - before:
-                with contextlib.suppress(OSError):
-                    os.sched_setaffinity(thread, allowed)
-            os.sched_setaffinity(0, allowed)
+            with contextlib.suppress(OSError):
+                os.sched_setaffinity(0, allowed)
+            # Until no new thread appears: one started meanwhile may have started another.
+            restored: set[int] = set()
+            for _ in range(16):
+                started = (_thread_ids() or set()) - before - restored
+                if not started:
+                    break
+                for thread in started:
+                    with contextlib.suppress(OSError):
+                        os.sched_setaffinity(thread, allowed)
+                restored |= started
 
     return create
 
 
-def cpu_pool_threads() -> int:
-    """Threads in XLA's CPU pool now (its threads are named ``tf_XLAEigen``; 0 before the backend starts)."""
-    count = 0
-    for thread in _thread_ids():
+def cpu_pool_thread_ids() -> list[int]:
+    """Ids of XLA's CPU pool threads (named ``tf_XLAEigen``); empty before the backend starts or without ``/proc``."""
+    found = []
+    for thread in sorted(_thread_ids() or ()):
         with contextlib.suppress(OSError):
-            count += Path(f"/proc/self/task/{thread}/comm").read_text().strip() == "tf_XLAEigen"
-    return count
+            if Path(f"/proc/self/task/{thread}/comm").read_text().strip() == "tf_XLAEigen":
+                found.append(thread)
+    return found
+
+
+def cpu_pool_threads() -> int:
+    """Threads in XLA's CPU pool now (0 before the backend starts, or where ``/proc`` cannot tell)."""
+    return len(cpu_pool_thread_ids())
 
 
 def _limit_cpu_threads(threads: int | None) -> bool:
@@ -165,7 +189,14 @@ def _limit_cpu_threads(threads: int | None) -> bool:
     from jax._src import xla_bridge
 
     registration = getattr(xla_bridge, "_backend_factories", {}).get("cpu")
-    if registration is None or xla_bridge.backends_are_initialized():
+    if registration is None:
+        return False
+    if xla_bridge.backends_are_initialized():
+        if os.environ.get("DTAMP_CPU_THREADS") is not None:
+            warnings.warn(
+                "DTAMP_CPU_THREADS is ignored: JAX's CPU backend started before dtamp was imported",
+                stacklevel=2,
+            )
         return False
     if getattr(registration.factory, "_dtamp_threads", None) is None:
         wrapped = with_cpu_threads(registration.factory, threads)
