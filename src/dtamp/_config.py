@@ -15,20 +15,22 @@ flags were measured on get them: XLA aborts the process on a flag it does
 not know, and these are experimental.
 
 XLA runs a CPU kernel's operations on a thread pool with one thread per core
-that the thread creating JAX's CPU client may use. The solver's kernels are thousands of operations of a
-few microseconds each, and handing them between threads costs more than it
-gains: in the second of two rounds on this project's 2-core machine, steady
-solves of the V-A scenes, two_blocks.yaml and the demo were 8-15% faster
-with one thread, chain_3 and drawer.yaml even, chain_5 and three_blocks.yaml
-23% and 16% slower (in the first round chain_5 was 19% faster; the rounds
-differed by more than that: docs/method.md, "CPU threads"). So when JAX
-creates its CPU client, dtamp sizes that pool to :data:`CPU_THREADS_DEFAULT`
-threads (``DTAMP_CPU_THREADS``: a number, at most one per core, or
-``auto`` for JAX's one per core). XLA reads the pool size from the creating thread's CPU affinity, so
-the client is created with that thread limited to the first cores allowed;
-the thread and every thread created meanwhile get the full affinity back,
-so nothing stays pinned. Like the flags, only for jaxlib releases where this
-was measured, on Linux, and only if the CPU backend has not started yet.
+that the thread creating JAX's CPU client may use. The solver's kernels are
+thousands of operations of a few microseconds each, and handing them between
+threads costs more than it gains: in the second of two rounds on this
+project's 2-core machine, steady solves of the V-A scenes, two_blocks.yaml
+and the demo were 8-15% faster with one thread, chain_3 and drawer.yaml
+even, chain_5 and three_blocks.yaml 23% and 16% slower (in the first round
+chain_5 was 19% faster; the rounds differed by more than that:
+docs/method.md, "CPU threads"). So when JAX creates its CPU client, dtamp
+sizes that pool to :data:`CPU_THREADS_DEFAULT` threads
+(``DTAMP_CPU_THREADS``: a number, at most one per core, or ``auto`` for
+JAX's one per core). XLA reads the pool size from the creating thread's CPU
+affinity, so the client is created with that thread limited to the first
+cores allowed; the thread and every thread created meanwhile get the full
+affinity back, so nothing stays pinned. Like the flags, only for jaxlib
+releases where this was measured, on Linux, and only if the CPU backend has
+not started yet.
 """
 
 from __future__ import annotations
@@ -182,27 +184,27 @@ def cpu_pool_threads() -> int:
     return len(cpu_pool_thread_ids())
 
 
-def _limit_cpu_threads(threads: int | None) -> bool:
-    """Wrap JAX's CPU client factory so that its pool has ``threads`` threads; whether it was done."""
+def _limit_cpu_threads(setting: str | None) -> None:
+    """Wrap JAX's CPU client factory so that its pool has the size ``DTAMP_CPU_THREADS`` (``setting``) asks for."""
+    threads = cpu_threads(setting)
     if threads is None or not hasattr(os, "sched_setaffinity") or not flags_apply(_jaxlib_version()):
-        return False
+        return
     from jax._src import xla_bridge
 
     registration = getattr(xla_bridge, "_backend_factories", {}).get("cpu")
     if registration is None:
-        return False
+        return
     if xla_bridge.backends_are_initialized():
-        if os.environ.get("DTAMP_CPU_THREADS") is not None:
+        if setting is not None:
             warnings.warn(
                 "DTAMP_CPU_THREADS is ignored: JAX's CPU backend started before dtamp was imported",
                 stacklevel=2,
             )
-        return False
+        return
     if getattr(registration.factory, "_dtamp_threads", None) is None:
         wrapped = with_cpu_threads(registration.factory, threads)
         wrapped._dtamp_threads = threads  # pyright: ignore[reportFunctionMemberAccess]
         registration.factory = wrapped
-    return True
 
 
 def configure() -> None:
@@ -216,7 +218,7 @@ def configure() -> None:
     if flags:
         os.environ["XLA_FLAGS"] = flags
     jax.config.update("jax_enable_x64", True)
-    _limit_cpu_threads(cpu_threads(os.environ.get("DTAMP_CPU_THREADS")))
+    _limit_cpu_threads(os.environ.get("DTAMP_CPU_THREADS"))
     folder = cache_dir()
     if folder is None:
         return
