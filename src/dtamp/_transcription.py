@@ -758,9 +758,14 @@ def _violated_row_blocks(jac, violated_rows):
         return jnp.einsum("iml,imk->ilk", jac, jac)
     counts = jnp.sum(violated_rows, axis=1)
     blocks = -(-rows // ROW_BLOCK)
-    # Stable: violated rows first, in row order; padded to whole blocks.
-    order = jnp.argsort(~violated_rows, axis=1, stable=True)
-    order = jnp.pad(order, ((0, 0), (0, blocks * ROW_BLOCK - rows)))
+    # Violated rows first, in row order, each moved to its rank among them
+    # (a scatter: XLA's sort, as argsort, cost about as much as the products).
+    # The slots after them stay row 0 and are masked below.
+    slots = jnp.where(violated_rows, jnp.cumsum(violated_rows, axis=1) - 1, blocks * ROW_BLOCK)
+    order = jnp.zeros((instances, blocks * ROW_BLOCK), jnp.int32)
+    order = order.at[jnp.arange(instances)[:, None], slots].set(
+        jnp.broadcast_to(jnp.arange(rows, dtype=jnp.int32), (instances, rows)), mode="drop"
+    )
 
     def block(state):
         b, total = state
@@ -768,9 +773,11 @@ def _violated_row_blocks(jac, violated_rows):
         part = jnp.take_along_axis(jac, picked[:, :, None], axis=1)
         valid = b * ROW_BLOCK + jnp.arange(ROW_BLOCK)[None, :] < counts[:, None]
         part = jnp.where(valid[:, :, None], part, 0.0)
-        return b + 1, total + jnp.einsum("iml,imk->ilk", part, part)
+        product = jnp.einsum("iml,imk->ilk", part, part)
+        return b + 1, product if total is None else total + product
 
-    state = (jnp.zeros((), jnp.int32), jnp.zeros((instances, n, n), jac.dtype))
+    # The first block outside the loop (nearly always the only one): no sum with zeros.
+    state = block((jnp.zeros((), jnp.int32), None))
     return jax.lax.while_loop(lambda s: s[0] * ROW_BLOCK < jnp.max(counts), block, state)[1]
 
 
