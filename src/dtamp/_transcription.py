@@ -410,8 +410,10 @@ class Problem:
             targets.append(target)
         # Host (NumPy) arrays: the kernels read them packed into device
         # buffers (``PackedTree`` in ``__init__``), the only transfer.
+        # Unsigned: JAX wraps negative indices of a signed array with a select
+        # per element (73,000 for wall.yaml's velocity family); these are never negative.
         self._scatter = tuple(
-            (f.indices[::run].astype(np.int32), target.reshape(f.instances // run, -1))
+            (f.indices[::run].astype(np.uint32), target.reshape(f.instances // run, -1).astype(np.uint32))
             for f, run, target in zip(self.families, self._runs, targets, strict=True)
         )
         self._data = tuple(
