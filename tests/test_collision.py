@@ -21,7 +21,6 @@ from dtamp._collision import (
     capsule_box_distance,
     capsule_capsule_distance,
     capsule_halfspace_distance,
-    first_argmin,
     point_box_distance,
 )
 from dtamp._collision_model import collision_model, fit_capsule
@@ -110,19 +109,6 @@ def test_capsule_box_distance_matches_sampled_axis_and_surface():
             gap = np.min(np.linalg.norm(axis[::20, None] - surface[None], axis=-1))
             assert value <= gap - radius + 1e-9
             assert value >= gap - radius - 0.02
-
-
-def test_first_argmin_is_argmin_with_ties_and_nans():
-    cases = [rng.normal(size=43), np.round(rng.normal(size=43), 0), np.full(43, 2.0)]
-    with_nan = rng.normal(size=43)
-    with_nan[[7, 30]] = np.nan
-    ties = np.array([3.0, 1.0, 0.0, 5.0, 0.0, 0.0])
-    cases += [with_nan, ties, np.array([np.inf, 1.0, -np.inf, -np.inf]), np.array([np.nan])]
-    for values in cases:
-        assert int(jax.jit(first_argmin)(jnp.asarray(values))) == int(jnp.argmin(jnp.asarray(values))), values
-    # Ties go to the first, a NaN anywhere to the first NaN, as with argmin.
-    assert int(first_argmin(jnp.asarray(ties))) == 2
-    assert int(first_argmin(jnp.asarray(with_nan))) == 7
 
 
 def test_box_box_distance_is_a_tight_lower_bound():

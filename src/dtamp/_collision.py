@@ -199,19 +199,7 @@ def segment_box_parameter(a: Vec3, b: Vec3, rotation: Float[Array, "3 3"], cente
     points = origin[None, :] + t[:, None] * direction[None, :]
     q = jnp.abs(points) - half[None, :]
     values = _norm(jnp.maximum(q, 0.0)) + jnp.minimum(jnp.max(q, axis=1), 0.0)
-    return t[first_argmin(values)]
-
-
-def first_argmin(values: Float[Array, " n"]) -> jax.Array:
-    """``jnp.argmin(values)`` (the first minimum, or the first NaN if any) by two plain reductions.
-
-    XLA's CPU backend runs ``argmin`` as one reduction over (value, index)
-    pairs, measured about twice as slow on the capsule-box candidates as a
-    minimum followed by a minimum over the indices that reach it.
-    """
-    key = jnp.where(jnp.isnan(values), -jnp.inf, values)
-    positions = jnp.arange(values.shape[0])
-    return jnp.min(jnp.where(key == jnp.min(key), positions, values.shape[0]))
+    return t[jnp.argmin(values)]
 
 
 def capsule_box_distance(
