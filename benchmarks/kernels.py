@@ -106,7 +106,7 @@ def _run(code: str, tree: Path, *args: str) -> str:
 
 
 def main() -> None:
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser = argparse.ArgumentParser(description=(__doc__ or "").splitlines()[0])
     parser.add_argument("scene", help="scene file (path relative to the repository root, or absolute)")
     parser.add_argument("--against", default="HEAD", help="git revision to compare with (default HEAD)")
     parser.add_argument("--rounds", type=int, default=4)
