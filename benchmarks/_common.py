@@ -3,6 +3,11 @@
 from __future__ import annotations
 
 import dataclasses
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
 
 from dtamp._scene import Scene, SolverSettings
 
@@ -32,3 +37,16 @@ def pop_overrides(argv: list[str]) -> list[str]:
         overrides.append(argv[at + 1])
         del argv[at : at + 2]
     return overrides
+
+
+def child_json(code: str, args: list[str], env: dict[str, str], what: str, cwd: Path | None = None) -> dict:
+    """Run ``code`` in a fresh Python process with ``env`` added; the JSON object on its last output line.
+
+    A failed child ends the script with ``what`` and the child's stderr.
+    """
+    done = subprocess.run(
+        [sys.executable, "-c", code, *args], env={**os.environ, **env}, capture_output=True, text=True, cwd=cwd
+    )
+    if done.returncode != 0:
+        raise SystemExit(f"{what} failed:\n{done.stderr}")
+    return json.loads(done.stdout.strip().splitlines()[-1])

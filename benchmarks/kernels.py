@@ -27,18 +27,17 @@ temporary folder.
 from __future__ import annotations
 
 import argparse
-import json
-import os
 import statistics
 import subprocess
-import sys
 import tempfile
 from pathlib import Path
+
+from _common import child_json
 
 ROOT = Path(__file__).resolve().parents[1]
 
 _RECORD = """
-import math, sys
+import json, math, sys
 import numpy as np
 import dtamp
 scene = dtamp.load_scene(sys.argv[1])
@@ -61,6 +60,7 @@ np.savez(
     near=np.array([c[3] for c in calls], dtype=float),
     bound=np.array([c[4] for c in calls], dtype=float),
 )
+print(json.dumps({"calls": len(calls)}))
 """
 
 _REPLAY = """
@@ -97,12 +97,9 @@ print(json.dumps({
 """
 
 
-def _run(code: str, tree: Path, *args: str) -> str:
-    env = {**os.environ, "PYTHONPATH": str(tree / "src"), "OPENBLAS_NUM_THREADS": "1"}
-    done = subprocess.run([sys.executable, "-c", code, *args], env=env, capture_output=True, text=True, cwd=tree)
-    if done.returncode != 0:
-        raise SystemExit(f"a child process in {tree} failed:\n{done.stderr}")
-    return done.stdout
+def _run(code: str, tree: Path, *args: str) -> dict:
+    env = {"PYTHONPATH": str(tree / "src"), "OPENBLAS_NUM_THREADS": "1"}
+    return child_json(code, list(args), env, f"a child process in {tree}", cwd=tree)
 
 
 def main() -> None:
@@ -125,7 +122,7 @@ def main() -> None:
                 # Each round reverses the order, so neither tree always runs first.
                 order = list(trees.items()) if round_ % 2 == 0 else list(trees.items())[::-1]
                 for name, tree in order:
-                    result = json.loads(_run(_REPLAY, tree, scene, calls, str(args.repeat)).strip().splitlines()[-1])
+                    result = _run(_REPLAY, tree, scene, calls, str(args.repeat))
                     results[name].append(result)
                     print(
                         f"round {round_ + 1} {name:>14s}: cost {result['cost_s']:.3f} s, "
@@ -134,8 +131,10 @@ def main() -> None:
                     )
         finally:
             subprocess.run(["git", "worktree", "remove", "--force", str(other)], cwd=ROOT, check=False)
+    # Equal across processes and trees, and across each process's own repeats.
     digests = {r["digest"] for rs in results.values() for r in rs}
-    print(f"results bitwise equal in every process: {len(digests) == 1}")
+    repeats_agree = all(r["digests_agree"] for rs in results.values() for r in rs)
+    print(f"results bitwise equal in every process: {len(digests) == 1 and repeats_agree}")
     for name, rs in results.items():
         total = statistics.median(r["cost_s"] + r["linearize_s"] for r in rs)
         print(

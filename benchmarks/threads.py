@@ -14,12 +14,10 @@ Prints one line per process and a summary per scene; nothing is written.
 from __future__ import annotations
 
 import argparse
-import json
-import os
 import statistics
-import subprocess
-import sys
 from pathlib import Path
+
+from _common import child_json
 
 ROOT = Path(__file__).resolve().parents[1]
 DEFAULT = [
@@ -51,17 +49,12 @@ print(json.dumps({"threads": cpu_pool_threads(), "iterations": result.report.ite
 
 
 def measure(scene: str, setting: str, repeat: int) -> dict:
-    env = {**os.environ, "DTAMP_CPU_THREADS": setting, "OPENBLAS_NUM_THREADS": "1"}
-    done = subprocess.run(
-        [sys.executable, "-c", _CHILD, str(ROOT / scene), str(repeat)], env=env, capture_output=True, text=True
-    )
-    if done.returncode != 0:
-        raise SystemExit(f"{scene} with DTAMP_CPU_THREADS={setting} failed:\n{done.stderr}")
-    return json.loads(done.stdout.strip().splitlines()[-1])
+    env = {"DTAMP_CPU_THREADS": setting, "OPENBLAS_NUM_THREADS": "1"}
+    return child_json(_CHILD, [str(ROOT / scene), str(repeat)], env, f"{scene} with DTAMP_CPU_THREADS={setting}")
 
 
 def main() -> None:
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser = argparse.ArgumentParser(description=(__doc__ or "").splitlines()[0])
     parser.add_argument("scenes", nargs="*", default=DEFAULT)
     parser.add_argument("--rounds", type=int, default=2)
     parser.add_argument("--repeat", type=int, default=3)
