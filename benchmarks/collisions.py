@@ -16,13 +16,15 @@ the problem with collisions on and off, compile, then time
   same in every solve, checked); ``per_iteration_ms`` = median solve_s /
   iterations;
 * inside one more steady solve, every call timed: ``solve_linearizations`` and
-  ``solve_cost_evaluations`` (the line search's trials, plus the solver's
+  ``solve_cost_evaluations`` (the solver's
   evaluations at the start and end of the solve, and a linearization's own
   one at a point the cost was not evaluated at, which is then also inside
   that linearization's time), their mean and largest times
   (``solve_linearize_ms``, ``solve_linearize_max_ms``, ``solve_cost_ms``),
   so that the iterates with many pairs in contact count as often as the
-  solve meets them.
+  solve meets them; and ``solve_line_searches`` / ``solve_line_search_ms``,
+  the line search's calls (each all its trials in one kernel call,
+  ``Problem.line_search``).
 
 Run by hand, not in CI: ``python benchmarks/collisions.py [SCENE ...] [--repeat N] [--set KEY=VALUE ...]``.
 Writes ``benchmarks/collisions.json`` (only without ``--set``, which changes
@@ -66,7 +68,7 @@ def measure(path: str, collisions: bool, overrides: list[str], repeat: int = REP
         times.append(steady.report.solve_s)
         paths.add((steady.report.iterations, steady.report.status))
     solve_s = float(np.median(times))
-    timed: dict[str, list[float]] = {"linearize": [], "cost": []}
+    timed: dict[str, list[float]] = {"linearize": [], "cost": [], "line_search": []}
 
     def timer(name: str, kind: str):
         call = getattr(problem, name)
@@ -80,7 +82,12 @@ def measure(path: str, collisions: bool, overrides: list[str], repeat: int = REP
         setattr(problem, name, timed_call)
 
     # The step model's solver linearizes by linearize_with_near_rows instead.
-    names = {"linearize": "linearize", "linearize_with_near_rows": "linearize", "cost": "cost"}
+    names = {
+        "linearize": "linearize",
+        "linearize_with_near_rows": "linearize",
+        "cost": "cost",
+        "line_search": "line_search",
+    }
     for name, kind in names.items():
         timer(name, kind)
     try:
@@ -124,6 +131,8 @@ def measure(path: str, collisions: bool, overrides: list[str], repeat: int = REP
         "solve_linearize_max_ms": round(float(np.max(timed["linearize"])), 2),
         "solve_cost_evaluations": len(timed["cost"]),
         "solve_cost_ms": round(float(np.mean(timed["cost"])), 2),
+        "solve_line_searches": len(timed["line_search"]),
+        "solve_line_search_ms": round(float(np.mean(timed["line_search"])), 2),
         "status": report.status,
         "max_violation": float(max(report.max_violation.values(), default=0.0)),
         "events": [e.describe() for e in result.events],
@@ -158,7 +167,8 @@ def main() -> None:
                 f"{row['iterations']:4d} it  {row['per_iteration_ms']:6.1f} ms/it  "
                 f"{row['status']}; in the solve: {row['solve_linearizations']} linearizations "
                 f"{row['solve_linearize_ms']:.2f} ms (at most {row['solve_linearize_max_ms']:.2f}), "
-                f"{row['solve_cost_evaluations']} costs {row['solve_cost_ms']:.2f} ms",
+                f"{row['solve_cost_evaluations']} costs {row['solve_cost_ms']:.2f} ms, "
+                f"{row['solve_line_searches']} line searches {row['solve_line_search_ms']:.2f} ms",
                 flush=True,
             )
     if not overrides:

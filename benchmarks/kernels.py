@@ -7,7 +7,9 @@ changing speed blurs. This script:
 
 1. solves the scene once with this checkout and records every call the
    solver makes to ``Problem.cost`` and ``Problem.linearize`` (points,
-   penalty weights, Armijo bounds);
+   penalty weights, Armijo bounds), a ``Problem.line_search`` as the cost
+   evaluations of its trials up to the accepted one (so that revisions from
+   before that kernel replay the same calls);
 2. checks out ``--against`` (a git revision, default ``HEAD``) in a
    temporary worktree;
 3. replays the recorded calls in fresh processes, this checkout and the
@@ -50,7 +52,15 @@ def record_cost(x, penalty, near=0.0, bound=math.inf):
 def record_linearize(x, penalty):
     calls.append((1, np.array(x), penalty, 0.0, math.inf))
     return linearize(x, penalty)
-problem.cost, problem.linearize = record_cost, record_linearize
+line_search = problem.line_search
+def record_line_search(x, step, bounds, penalty, near=0.0):
+    # As the cost evaluations of its trials, which any revision can replay.
+    result = line_search(x, step, bounds, penalty, near)
+    last = result[0] if result[0] >= 0 else len(bounds) - 1
+    for k in range(last + 1):
+        calls.append((0, np.asarray(x) + 0.5**k * np.asarray(step), penalty, near, float(bounds[k])))
+    return result
+problem.cost, problem.linearize, problem.line_search = record_cost, record_linearize, record_line_search
 dtamp.solve(scene, problem=problem)
 np.savez(
     sys.argv[2],

@@ -394,6 +394,48 @@ def test_active_set_linearization_equals_the_full_one(monkeypatch):
     assert stopped_after_environment
 
 
+def test_line_search_kernel_takes_the_trial_the_cost_calls_would_take():
+    """One ``Problem.line_search`` call accepts the first trial that one ``cost`` call per trial would.
+
+    Trials ``x + 2^-k step`` against bounds that reject none, the first two,
+    all but the last, and all of them; the accepted trial's cost and
+    objective are those of an unbounded evaluation there, and the
+    linearization at it (reusing its evaluation) equals the one after a
+    fresh cost evaluation.
+    """
+    scene = dtamp.load_scene(REPO / "scenes" / "paper" / "chain_1.yaml")
+    problem = dtamp.build_problem(scene)
+    reference = dtamp.build_problem(scene)
+    penalty = (1e3, 1e6)
+    rng = np.random.default_rng(11)
+    x = initial_guess(problem)
+    step = rng.normal(0.0, 0.3, x.size)
+    fractions = 0.5 ** np.arange(transcription.LINE_SEARCH_TRIALS)
+    costs = np.array([reference.cost(x + f * step, penalty) for f in fractions])
+    assert len(set(costs[:, 0])) == len(fractions)  # distinct trials, so the index is checked
+    below = costs[:, 0] - 1e-9 * np.abs(costs[:, 0])
+    for accept in (0, 2, len(fractions) - 1, None):
+        bounds = costs[:, 0] + 1.0
+        if accept is None:
+            bounds = below.copy()
+        else:
+            bounds[:accept] = below[:accept]
+        k, total, objective = problem.line_search(x, step, bounds, penalty)
+        if accept is None:
+            assert k == -1 and np.isnan(total) and np.isnan(objective)
+            continue
+        assert k == accept
+        np.testing.assert_allclose([total, objective], costs[accept], rtol=1e-12)
+        trial = x + fractions[accept] * step
+        cost_a, grad_a, hess_a, viol_a = problem.linearize(trial, penalty)
+        reference.cost(trial, penalty)
+        cost_r, grad_r, hess_r, viol_r = reference.linearize(trial, penalty)
+        np.testing.assert_allclose(cost_a, cost_r, rtol=1e-12)
+        np.testing.assert_allclose(grad_a, grad_r, rtol=1e-10, atol=1e-10 * np.abs(grad_r).max())
+        np.testing.assert_allclose(hess_a, hess_r, rtol=1e-10, atol=1e-10 * np.abs(hess_r).max())
+        assert viol_a == pytest.approx(viol_r)
+
+
 def test_shared_robot_geometry_gives_the_same_cost():
     """The cost reads each robot's world geometry from one table per model
     (``SharedTable``); a wrong row would give another robot's or another

@@ -357,11 +357,16 @@ class Problem:
             data, _, shared = packed.unpack(buffers)
             return _cost_impl(spec, tables, stages, x, penalty, near, bound, data, shared)
 
+        def line_search_kernel(x, step, bounds, penalty, near, buffers):
+            data, _, shared = packed.unpack(buffers)
+            return _line_search_impl(spec, tables, stages, x, step, bounds, penalty, near, data, shared)
+
         def near_kernel(x, buffers, masks):
             return _near_impl(spec, modelled, x, packed.unpack(buffers)[0], masks[1])
 
         self._linearize: Callable[..., Any] = jax.jit(linearize_kernel)
         self._cost: Callable[..., Any] = jax.jit(cost_kernel)
+        self._line_search: Callable[..., Any] = jax.jit(line_search_kernel)
         self._near: Callable[..., Any] = jax.jit(near_kernel)
         self._compiled = False
         self._near_compiled = False
@@ -503,12 +508,18 @@ class Problem:
             {
                 "linearize": (self._linearize, (x, penalty, self._buffers, self._no_masks)),
                 "cost": (self._cost, (x, penalty, jnp.zeros(()), jnp.zeros(()), self._buffers)),
+                "line_search": (
+                    self._line_search,
+                    (x, x, jnp.zeros(LINE_SEARCH_TRIALS), penalty, jnp.zeros(()), self._buffers),
+                ),
             },
         )
         if loaded is not None:
             self._linearize, self._cost = jax.jit(loaded["linearize"]), jax.jit(loaded["cost"])
+            self._line_search = jax.jit(loaded["line_search"])
         self.linearize(np.zeros(self.size), (1.0, 1.0))
         self.cost(np.zeros(self.size), (1.0, 1.0))
+        self.line_search(np.zeros(self.size), np.zeros(self.size), np.full(LINE_SEARCH_TRIALS, -1.0), (1.0, 1.0))
         self._compiled = True
 
     def _kernel_key(self) -> str | None:
@@ -592,6 +603,40 @@ class Problem:
         # A partial evaluation has no instance masks for the linearization.
         self._last_cost = None if exceeded else _CostPoint(x.copy(), masks, near, weights, total)
         return total, objective
+
+    def line_search(
+        self, x: np.ndarray, step: np.ndarray, bounds: np.ndarray, penalty: tuple[float, float], near: float = 0.0
+    ) -> tuple[int, float, float]:
+        """The first trial ``x + 2^-k step`` whose cost is at most ``bounds[k]``, in one kernel call.
+
+        The trials are those of :meth:`cost` with ``bound=bounds[k]`` for
+        ``k = 0, 1, ...`` (``len(bounds) == LINE_SEARCH_TRIALS``), each
+        cut short the same way; the accepted one is evaluated whole, and the
+        linearization at it reuses that evaluation as after :meth:`cost`.
+        Doing the backtracking in the kernel spares a call (its dispatch and
+        a hand-over between threads) per rejected trial. The fractions are
+        powers of two, so ``x + 2^-k step`` rounds the same here and on the host.
+
+        Returns:
+            (k, total cost, objective part) of the accepted trial; k = -1 and
+            NaNs when none is accepted.
+        """
+        x = np.asarray(x, dtype=np.float64)
+        step = np.asarray(step, dtype=np.float64)
+        bounds = np.asarray(bounds, dtype=np.float64)
+        if bounds.shape != (LINE_SEARCH_TRIALS,):
+            raise ValueError(f"line_search: {bounds.shape} bounds, expected ({LINE_SEARCH_TRIALS},)")
+        result, masks = self._line_search(
+            x, step, bounds, np.asarray(penalty, dtype=np.float64), np.float64(near), self._buffers
+        )
+        index, total, objective = np.asarray(result)
+        k = int(index)
+        if k < 0:
+            self._last_cost = None
+            return -1, math.nan, math.nan
+        weights = (float(penalty[0]), float(penalty[1]))
+        self._last_cost = _CostPoint(x + 2.0**-k * step, masks, near, weights, float(total))
+        return k, float(total), float(objective)
 
     def linearize_with_near_rows(
         self, x: np.ndarray, penalty: tuple[float, float], near: float
@@ -909,6 +954,39 @@ def _cost_impl(spec, tables, stages, x, penalty, near, bound, data, shared):
 
     # Cost, objective and the flag in one array: one transfer to the host.
     return evaluate(0, [None] * len(spec), {}, None)
+
+
+#: Trials of :meth:`Problem.line_search`: step fractions 1, 1/2, ..., 1/64.
+LINE_SEARCH_TRIALS = 7
+
+
+def _line_search_impl(spec, tables, stages, x, step, bounds, penalty, near, data, shared):
+    """[k, total, objective] of the first trial ``x + 2^-k step`` with a cost <= ``bounds[k]``, and its masks.
+
+    Each trial is :func:`_cost_impl` with its bound (cut short when the
+    cheap stages already exceed it); k is -1 when none passes.
+    """
+    trials = bounds.shape[0]
+    costs_shape, masks_shape = jax.eval_shape(
+        lambda: _cost_impl(spec, tables, stages, x, penalty, near, bounds[0], data, shared)
+    )
+
+    def trial(state):
+        k, fraction, _, _, _ = state
+        costs, masks = _cost_impl(spec, tables, stages, x + fraction * step, penalty, near, bounds[k], data, shared)
+        passed = jnp.isfinite(costs[0]) & (costs[0] <= bounds[k])
+        return k + 1, fraction * 0.5, passed, costs, masks
+
+    state = (
+        jnp.zeros((), jnp.int32),
+        jnp.ones(()),
+        jnp.zeros((), bool),
+        jnp.zeros(costs_shape.shape, costs_shape.dtype),
+        jnp.zeros(masks_shape.shape, masks_shape.dtype),
+    )
+    k, _, passed, costs, masks = jax.lax.while_loop(lambda s: ~s[2] & (s[0] < trials), trial, state)
+    index = jnp.where(passed, k - 1, -1).astype(costs.dtype)
+    return jnp.concatenate([index[None], costs[:2]]), masks
 
 
 def _cost_stages(families: Sequence[ResidualFamily], reads: Sequence[tuple[int, ...]]) -> tuple[int, ...]:
