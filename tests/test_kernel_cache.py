@@ -4,6 +4,7 @@ import numpy as np
 
 import dtamp
 from dtamp import _kernel_cache
+from dtamp import _transcription as transcription
 
 from .conftest import SCENES
 
@@ -14,7 +15,8 @@ def test_exported_kernels_are_reused_and_agree(tmp_path, monkeypatch):
     first = dtamp.build_problem(scene)
     first.compile()
     stored = sorted(p.name for p in (tmp_path / "jax" / "dtamp-kernels").iterdir())
-    assert len(stored) == 2 and all(name.endswith(".bin") for name in stored)
+    # The linearization, the cost and the line search.
+    assert len(stored) == 3 and all(name.endswith(".bin") for name in stored)
 
     second = dtamp.build_problem(scene)
     assert second._kernel_key() == first._kernel_key()
@@ -25,6 +27,8 @@ def test_exported_kernels_are_reused_and_agree(tmp_path, monkeypatch):
     np.testing.assert_allclose(a[0], b[0])
     np.testing.assert_allclose(a[2], b[2])
     assert first.cost(x, (1e3, 1e6)) == second.cost(x, (1e3, 1e6))
+    step, bounds = -0.5 * x, np.full(transcription.LINE_SEARCH_TRIALS, np.inf)
+    assert first.line_search(x, step, bounds, (1e3, 1e6)) == second.line_search(x, step, bounds, (1e3, 1e6))
 
 
 def test_key_changes_with_baked_constants():
@@ -66,7 +70,8 @@ def test_objective_weights_are_arguments_not_baked_constants(tmp_path, monkeypat
     assert second._kernel_key() == first._kernel_key()
     first.compile()
     second.compile()
-    assert len(list((tmp_path / "jax" / "dtamp-kernels").iterdir())) == 2  # one linearize, one cost
+    # One linearization, one cost, one line search kernel.
+    assert len(list((tmp_path / "jax" / "dtamp-kernels").iterdir())) == 3
     x = np.random.default_rng(1).normal(0.0, 0.2, first.size)
     name = "joint_velocity"
     only = [f for f in first.families if f.name == name]
