@@ -15,8 +15,8 @@ def test_exported_kernels_are_reused_and_agree(tmp_path, monkeypatch):
     first = dtamp.build_problem(scene)
     first.compile()
     stored = sorted(p.name for p in (tmp_path / "jax" / "dtamp-kernels").iterdir())
-    # The linearization, the cost and the line search.
-    assert len(stored) == 3 and all(name.endswith(".bin") for name in stored)
+    # The linearization and the cost (which is also the line search).
+    assert len(stored) == 2 and all(name.endswith(".bin") for name in stored)
 
     second = dtamp.build_problem(scene)
     assert second._kernel_key() == first._kernel_key()
@@ -70,8 +70,7 @@ def test_objective_weights_are_arguments_not_baked_constants(tmp_path, monkeypat
     assert second._kernel_key() == first._kernel_key()
     first.compile()
     second.compile()
-    # One linearization, one cost, one line search kernel.
-    assert len(list((tmp_path / "jax" / "dtamp-kernels").iterdir())) == 3
+    assert len(list((tmp_path / "jax" / "dtamp-kernels").iterdir())) == 2  # one linearize, one cost
     x = np.random.default_rng(1).normal(0.0, 0.2, first.size)
     name = "joint_velocity"
     only = [f for f in first.families if f.name == name]

@@ -353,20 +353,20 @@ class Problem:
 
         stages = _cost_stages(self.families, tables[1])
 
-        def cost_kernel(x, penalty, near, bound, buffers):
+        # One kernel for the cost and the line search (a cost evaluation is a
+        # line search of one trial): compiled once, not twice (20 s of
+        # wall.yaml's first compile).
+        def cost_kernel(x, step, bounds, trials, penalty, near, buffers):
             data, _, shared = packed.unpack(buffers)
-            return _cost_impl(spec, tables, stages, x, penalty, near, bound, data, shared)
-
-        def line_search_kernel(x, step, bounds, penalty, near, buffers):
-            data, _, shared = packed.unpack(buffers)
-            return _line_search_impl(spec, tables, stages, x, step, bounds, penalty, near, data, shared)
+            return _line_search_impl(spec, tables, stages, x, step, bounds, trials, penalty, near, data, shared)
 
         def near_kernel(x, buffers, masks):
             return _near_impl(spec, modelled, x, packed.unpack(buffers)[0], masks[1])
 
         self._linearize: Callable[..., Any] = jax.jit(linearize_kernel)
         self._cost: Callable[..., Any] = jax.jit(cost_kernel)
-        self._line_search: Callable[..., Any] = jax.jit(line_search_kernel)
+        # Problem.cost evaluates the one trial -0 + 1 * x: exactly x, signed zeros included.
+        self._negative_zeros = np.full(self.size, -0.0)
         self._near: Callable[..., Any] = jax.jit(near_kernel)
         self._compiled = False
         self._near_compiled = False
@@ -507,19 +507,24 @@ class Problem:
             self._kernel_key(),
             {
                 "linearize": (self._linearize, (x, penalty, self._buffers, self._no_masks)),
-                "cost": (self._cost, (x, penalty, jnp.zeros(()), jnp.zeros(()), self._buffers)),
-                "line_search": (
-                    self._line_search,
-                    (x, x, jnp.zeros(LINE_SEARCH_TRIALS), penalty, jnp.zeros(()), self._buffers),
+                "cost": (
+                    self._cost,
+                    (
+                        x,
+                        x,
+                        jnp.zeros(LINE_SEARCH_TRIALS),
+                        jnp.ones((), jnp.int32),
+                        penalty,
+                        jnp.zeros(()),
+                        self._buffers,
+                    ),
                 ),
             },
         )
         if loaded is not None:
             self._linearize, self._cost = jax.jit(loaded["linearize"]), jax.jit(loaded["cost"])
-            self._line_search = jax.jit(loaded["line_search"])
         self.linearize(np.zeros(self.size), (1.0, 1.0))
         self.cost(np.zeros(self.size), (1.0, 1.0))
-        self.line_search(np.zeros(self.size), np.zeros(self.size), np.full(LINE_SEARCH_TRIALS, -1.0), (1.0, 1.0))
         self._compiled = True
 
     def _kernel_key(self) -> str | None:
@@ -592,13 +597,21 @@ class Problem:
         ``screen_first`` ones, then the rest); when the families evaluated so
         far already sum to more, the later stages are skipped, and the result
         is that partial sum, a lower bound of the cost above ``bound``, with a
-        NaN objective.
+        NaN objective. It is the line-search kernel's evaluation of one trial
+        (:meth:`line_search`).
         """
         x = np.asarray(x, dtype=np.float64)
+        bounds = np.full(LINE_SEARCH_TRIALS, bound, dtype=np.float64)
         costs, masks = self._cost(
-            x, np.asarray(penalty, dtype=np.float64), np.float64(near), np.float64(bound), self._buffers
+            self._negative_zeros,
+            x,
+            bounds,
+            np.int32(1),
+            np.asarray(penalty, dtype=np.float64),
+            np.float64(near),
+            self._buffers,
         )
-        total, objective, exceeded = (float(c) for c in np.asarray(costs))
+        _, total, objective, exceeded = (float(c) for c in np.asarray(costs))
         weights = (float(penalty[0]), float(penalty[1]))
         # A partial evaluation has no instance masks for the linearization.
         self._last_cost = None if exceeded else _CostPoint(x.copy(), masks, near, weights, total)
@@ -614,8 +627,9 @@ class Problem:
         cut short the same way; the accepted one is evaluated whole, and the
         linearization at it reuses that evaluation as after :meth:`cost`.
         Doing the backtracking in the kernel spares a call (its dispatch and
-        a hand-over between threads) per rejected trial. The fractions are
-        powers of two, so ``x + 2^-k step`` rounds the same here and on the host.
+        two hand-overs between threads) per rejected trial; the kernel is the
+        one :meth:`cost` calls, compiled once. The fractions are powers of
+        two, so ``x + 2^-k step`` rounds the same here and on the host.
 
         Returns:
             (k, total cost, objective part) of the accepted trial; k = -1 and
@@ -626,10 +640,16 @@ class Problem:
         bounds = np.asarray(bounds, dtype=np.float64)
         if bounds.shape != (LINE_SEARCH_TRIALS,):
             raise ValueError(f"line_search: {bounds.shape} bounds, expected ({LINE_SEARCH_TRIALS},)")
-        result, masks = self._line_search(
-            x, step, bounds, np.asarray(penalty, dtype=np.float64), np.float64(near), self._buffers
+        result, masks = self._cost(
+            x,
+            step,
+            bounds,
+            np.int32(LINE_SEARCH_TRIALS),
+            np.asarray(penalty, dtype=np.float64),
+            np.float64(near),
+            self._buffers,
         )
-        index, total, objective = np.asarray(result)
+        index, total, objective, _ = np.asarray(result)
         k = int(index)
         if k < 0:
             self._last_cost = None
@@ -960,13 +980,15 @@ def _cost_impl(spec, tables, stages, x, penalty, near, bound, data, shared):
 LINE_SEARCH_TRIALS = 7
 
 
-def _line_search_impl(spec, tables, stages, x, step, bounds, penalty, near, data, shared):
-    """[k, total, objective] of the first trial ``x + 2^-k step`` with a cost <= ``bounds[k]``, and its masks.
+def _line_search_impl(spec, tables, stages, x, step, bounds, trials, penalty, near, data, shared):
+    """The first of ``trials`` trials ``x + 2^-k step`` with a cost <= ``bounds[k]``.
 
     Each trial is :func:`_cost_impl` with its bound (cut short when the
-    cheap stages already exceed it); k is -1 when none passes.
+    cheap stages already exceed it). Returns [k, total, objective, 1 if
+    partly evaluated] of the last trial evaluated, with its masks; k is -1
+    when none passed. :meth:`Problem.cost` is one trial from ``x = -0``
+    with ``step`` the point.
     """
-    trials = bounds.shape[0]
     costs_shape, masks_shape = jax.eval_shape(
         lambda: _cost_impl(spec, tables, stages, x, penalty, near, bounds[0], data, shared)
     )
@@ -986,7 +1008,7 @@ def _line_search_impl(spec, tables, stages, x, step, bounds, penalty, near, data
     )
     k, _, passed, costs, masks = jax.lax.while_loop(lambda s: ~s[2] & (s[0] < trials), trial, state)
     index = jnp.where(passed, k - 1, -1).astype(costs.dtype)
-    return jnp.concatenate([index[None], costs[:2]]), masks
+    return jnp.concatenate([index[None], costs]), masks
 
 
 def _cost_stages(families: Sequence[ResidualFamily], reads: Sequence[tuple[int, ...]]) -> tuple[int, ...]:
