@@ -8,7 +8,8 @@ e.g. ``--set solver.step_model=collision_cubic``).
   goal moved 5 cm either way across the lane; a variant is solved when it
   converges with the k - 1 neighbour handovers.
 * va: the V-A scenes (wall.yaml, no_wall.yaml) with ``solver.initial_damping``
-  changed by +-0.1% and +-1% and the block's start moved 1 cm along x or y;
+  changed by +-0.1% and +-1%, the block's start moved 1 cm along x or y,
+  and its start turned by +-1 microradian about the vertical;
   a variant is solved when it converges with the paper's plan (wall: the UR5
   picks and hands over to the Kinova; no wall: the Kinova alone).
 * fig4: two_blocks.yaml as shipped and with either block's start and goal
@@ -51,6 +52,18 @@ def va_variants(scene):
         offset[axis] = delta
         moved = dataclasses.replace(block, start=Pose(block.start.position + offset, block.start.rotation))
         yield f"start {'xy'[axis]}{delta:+.2f}", scene.replace(objects=(moved,))
+    for yaw in (-1e-6, 1e-6):
+        # Turned by a microradian about the vertical: no longer exactly
+        # aligned with the wall (docs/experiments.md, V-A).
+        turned = dataclasses.replace(block, start=Pose(block.start.position, _yawed(yaw) @ block.start.rotation))
+        yield f"start yaw{yaw:+.0e}", scene.replace(objects=(turned,))
+
+
+def _yawed(angle: float):
+    import numpy as np
+
+    c, s = np.cos(angle), np.sin(angle)
+    return np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
 
 
 def fig4_variants(scene):
@@ -113,7 +126,7 @@ def _sweep(names, variants, is_solved) -> tuple[int, int]:
                 for e in result.events
             )
             print(
-                f"{name:7s} {label:13s} {'OK ' if ok else 'BAD'} {result.report.status:26s} "
+                f"{name:7s} {label:15s} {'OK ' if ok else 'BAD'} {result.report.status:26s} "
                 f"it {result.report.iterations:4d} solve {result.report.solve_s:.2f} s  {plan}",
                 flush=True,
             )
