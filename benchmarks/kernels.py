@@ -17,10 +17,14 @@ changing speed blurs. This script:
    times (default 4): each process builds
    the problem, compiles or loads its kernels, replays once untimed, then
    ``--repeat`` times timed (default 3), and reports the seconds spent in
-   the cost and in the linearization (medians over its repeats) and a
-   digest of every returned value.
+   the cost and in the linearization (medians over its repeats) and
+   digests of the cost totals, of the objective parts the cost evaluations
+   also return (only reported), and of the linearizations.
 
-Equal digests mean bitwise-equal results. Run by hand, not in CI:
+Equal digests mean bitwise-equal results. Since the cost became the
+line-search kernel's single trial, cost totals and objective parts can
+differ from older revisions' in the last bit (the loop's kernel sums them
+differently); the linearizations are the same. Run by hand, not in CI:
 ``python benchmarks/kernels.py SCENE [--against REV] [--rounds N] [--repeat N]``.
 Prints one line per process and a summary; nothing is written outside a
 temporary folder.
@@ -82,7 +86,9 @@ calls = np.load(sys.argv[2])
 problem = dtamp.build_problem(scene)
 problem.compile()
 def replay():
-    spent, digest = [0.0, 0.0], hashlib.sha256()
+    spent = [0.0, 0.0]
+    # Cost totals, objective parts (only reported), linearizations.
+    digests = [hashlib.sha256(), hashlib.sha256(), hashlib.sha256()]
     columns = (calls["kind"], calls["x"], calls["penalty"], calls["near"], calls["bound"])
     for kind, x, penalty, near, bound in zip(*columns):
         penalty = (float(penalty[0]), float(penalty[1]))
@@ -90,18 +96,19 @@ def replay():
         if kind == 0:
             total, objective = problem.cost(x, penalty, float(near), float(bound))
             spent[0] += time.perf_counter() - start
-            digest.update(repr((total, objective)).encode())
+            digests[0].update(repr(total).encode())
+            digests[1].update(repr(objective).encode())
         else:
             cost, grad, hess, violations = problem.linearize(x, penalty)
             spent[1] += time.perf_counter() - start
-            digest.update(repr((cost, sorted(violations.items()))).encode() + grad.tobytes() + hess.tobytes())
-    return spent, digest.hexdigest()[:16]
+            digests[2].update(repr((cost, sorted(violations.items()))).encode() + grad.tobytes() + hess.tobytes())
+    return spent, tuple(d.hexdigest()[:16] for d in digests)
 replay()
 runs = [replay() for _ in range(int(sys.argv[3]))]
 print(json.dumps({
     "cost_s": statistics.median(r[0][0] for r in runs),
     "linearize_s": statistics.median(r[0][1] for r in runs),
-    "digest": runs[0][1],
+    "digests": runs[0][1],
     "digests_agree": len({r[1] for r in runs}) == 1,
 }))
 """
@@ -136,15 +143,16 @@ def main() -> None:
                     results[name].append(result)
                     print(
                         f"round {round_ + 1} {name:>14s}: cost {result['cost_s']:.3f} s, "
-                        f"linearization {result['linearize_s']:.3f} s, digest {result['digest']}",
+                        f"linearization {result['linearize_s']:.3f} s, digests {' '.join(result['digests'])}",
                         flush=True,
                     )
         finally:
             subprocess.run(["git", "worktree", "remove", "--force", str(other)], cwd=ROOT, check=False)
     # Equal across processes and trees, and across each process's own repeats.
-    digests = {r["digest"] for rs in results.values() for r in rs}
     repeats_agree = all(r["digests_agree"] for rs in results.values() for r in rs)
-    print(f"results bitwise equal in every process: {len(digests) == 1 and repeats_agree}")
+    for k, what in enumerate(("cost totals", "objective parts (only reported)", "linearizations")):
+        equal = len({r["digests"][k] for rs in results.values() for r in rs}) == 1
+        print(f"{what} bitwise equal in every process: {equal and repeats_agree}")
     for name, rs in results.items():
         total = statistics.median(r["cost_s"] + r["linearize_s"] for r in rs)
         print(
