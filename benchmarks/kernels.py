@@ -46,6 +46,7 @@ _RECORD = """
 import json, math, sys
 import numpy as np
 import dtamp
+from dtamp._transcription import LINE_SEARCH_FRACTIONS
 scene = dtamp.load_scene(sys.argv[1])
 problem = dtamp.build_problem(scene)
 calls = []
@@ -62,7 +63,7 @@ def record_line_search(x, step, bounds, penalty, near=0.0):
     result = line_search(x, step, bounds, penalty, near)
     last = result[0] if result[0] >= 0 else len(bounds) - 1
     for k in range(last + 1):
-        calls.append((0, np.asarray(x) + 0.5**k * np.asarray(step), penalty, near, float(bounds[k])))
+        calls.append((0, np.asarray(x) + LINE_SEARCH_FRACTIONS[k] * np.asarray(step), penalty, near, float(bounds[k])))
     return result
 problem.cost, problem.linearize, problem.line_search = record_cost, record_linearize, record_line_search
 dtamp.solve(scene, problem=problem)

@@ -29,7 +29,10 @@ from pathlib import Path
 
 os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
 
+import numpy as np  # noqa: E402
+
 import dtamp  # noqa: E402
+from dtamp._rotations import rpy_to_matrix_np  # noqa: E402
 from dtamp._scene import Pose  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -55,15 +58,9 @@ def va_variants(scene):
     for yaw in (-1e-6, 1e-6):
         # Turned by a microradian about the vertical: no longer exactly
         # aligned with the wall (docs/experiments.md, V-A).
-        turned = dataclasses.replace(block, start=Pose(block.start.position, _yawed(yaw) @ block.start.rotation))
+        yawed = rpy_to_matrix_np(np.array([0.0, 0.0, yaw])) @ block.start.rotation
+        turned = dataclasses.replace(block, start=Pose(block.start.position, yawed))
         yield f"start yaw{yaw:+.0e}", scene.replace(objects=(turned,))
-
-
-def _yawed(angle: float):
-    import numpy as np
-
-    c, s = np.cos(angle), np.sin(angle)
-    return np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
 
 
 def fig4_variants(scene):

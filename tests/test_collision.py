@@ -410,7 +410,7 @@ def test_line_search_kernel_takes_the_trial_the_cost_calls_would_take():
     rng = np.random.default_rng(11)
     x = initial_guess(problem)
     step = rng.normal(0.0, 0.3, x.size)
-    fractions = 0.5 ** np.arange(transcription.LINE_SEARCH_TRIALS)
+    fractions = np.array(transcription.LINE_SEARCH_FRACTIONS)
     costs = np.array([reference.cost(x + f * step, penalty) for f in fractions])
     assert len(set(costs[:, 0])) == len(fractions)  # distinct trials, so the index is checked
     below = costs[:, 0] - 1e-9 * np.abs(costs[:, 0])
@@ -420,13 +420,14 @@ def test_line_search_kernel_takes_the_trial_the_cost_calls_would_take():
             bounds = below.copy()
         else:
             bounds[:accept] = below[:accept]
-        k, total, objective = problem.line_search(x, step, bounds, penalty)
+        k, point, total, objective = problem.line_search(x, step, bounds, penalty)
         if accept is None:
-            assert k == -1 and np.isnan(total) and np.isnan(objective)
+            assert k == -1 and point is None and np.isnan(total) and np.isnan(objective)
             continue
         assert k == accept
         np.testing.assert_allclose([total, objective], costs[accept], rtol=1e-12)
         trial = x + fractions[accept] * step
+        np.testing.assert_array_equal(point, trial)
         cost_a, grad_a, hess_a, viol_a = problem.linearize(trial, penalty)
         reference.cost(trial, penalty)
         cost_r, grad_r, hess_r, viol_r = reference.linearize(trial, penalty)

@@ -28,7 +28,10 @@ def test_exported_kernels_are_reused_and_agree(tmp_path, monkeypatch):
     np.testing.assert_allclose(a[2], b[2])
     assert first.cost(x, (1e3, 1e6)) == second.cost(x, (1e3, 1e6))
     step, bounds = -0.5 * x, np.full(transcription.LINE_SEARCH_TRIALS, np.inf)
-    assert first.line_search(x, step, bounds, (1e3, 1e6)) == second.line_search(x, step, bounds, (1e3, 1e6))
+    k_a, point_a, *costs_a = first.line_search(x, step, bounds, (1e3, 1e6))
+    k_b, point_b, *costs_b = second.line_search(x, step, bounds, (1e3, 1e6))
+    assert k_a == k_b == 0 and costs_a == costs_b
+    np.testing.assert_array_equal(point_a, point_b)
 
 
 def test_key_changes_with_baked_constants():

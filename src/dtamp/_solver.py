@@ -26,15 +26,11 @@ import scipy.sparse
 
 from dtamp._scene import PenaltySettings, SolverSettings
 from dtamp._step_model import CollisionCubicModel
-from dtamp._transcription import LINE_SEARCH_TRIALS, Problem
+from dtamp._transcription import LINE_SEARCH_FRACTIONS, Problem
 
 __all__ = ["BandedCholesky", "IterationRecord", "SolveReport", "SparseCholesky", "gauss_newton", "make_factorization"]
 
 _ARMIJO = 1e-4
-_MIN_STEP_FRACTION = 1.0 / 64.0
-#: The line search's step fractions: 1, 1/2, ... down to _MIN_STEP_FRACTION.
-_STEP_FRACTIONS = tuple(0.5**k for k in range(LINE_SEARCH_TRIALS))
-assert _STEP_FRACTIONS[-1] == _MIN_STEP_FRACTION
 _MAX_DAMPING = 1e10
 _SIMPLICIAL_MAX_SIZE = 5000
 #: The stall stop (``penalty.stall_growths``) ignores violations below this
@@ -364,14 +360,14 @@ def gauss_newton(
                 status = "factorization_failed"
                 break
             continue
-        # Backtracking by halves from the whole step to _MIN_STEP_FRACTION of
-        # it, against Armijo's bound, all in one kernel call: a trial the
-        # cheap families already put above its bound is rejected without
-        # evaluating the collision families.
-        bounds = np.array([cost + _ARMIJO * alpha * slope for alpha in _STEP_FRACTIONS])
-        accepted_trial, _, trial_objective = problem.line_search(x, step, bounds, tuple(mu), near)
-        accepted = accepted_trial >= 0
-        alpha = _STEP_FRACTIONS[accepted_trial] if accepted else 0.0
+        # Backtracking by halves from the whole step to 1/64 of it, against
+        # Armijo's bound, all in one kernel call: a trial the cheap families
+        # already put above its bound is rejected without evaluating the
+        # collision families.
+        bounds = np.array([cost + _ARMIJO * alpha * slope for alpha in LINE_SEARCH_FRACTIONS])
+        accepted_trial, trial, _, trial_objective = problem.line_search(x, step, bounds, tuple(mu), near)
+        accepted = trial is not None
+        alpha = LINE_SEARCH_FRACTIONS[accepted_trial] if accepted else 0.0
         if not accepted:
             damping *= 10.0
             failures += 1
@@ -382,7 +378,7 @@ def gauss_newton(
         else:
             failures = 0
             iteration += 1
-            x = x + alpha * step
+            x = trial
             previous = cost
             objective = trial_objective
             cost, grad, hess, violations, near_rows = linearize(x, mu)

@@ -619,7 +619,7 @@ class Problem:
 
     def line_search(
         self, x: np.ndarray, step: np.ndarray, bounds: np.ndarray, penalty: tuple[float, float], near: float = 0.0
-    ) -> tuple[int, float, float]:
+    ) -> tuple[int, np.ndarray | None, float, float]:
         """The first trial ``x + 2^-k step`` whose cost is at most ``bounds[k]``, in one kernel call.
 
         The trials are those of :meth:`cost` with ``bound=bounds[k]`` for
@@ -632,7 +632,9 @@ class Problem:
         two, so ``x + 2^-k step`` rounds the same here and on the host.
 
         Returns:
-            (k, total cost, objective part) of the accepted trial; k = -1 and
+            (k, point, total cost, objective part) of the accepted trial
+            (``point`` is ``x + LINE_SEARCH_FRACTIONS[k] * step``, the point
+            the next linearization reuses this evaluation at); -1, None and
             NaNs when none is accepted.
         """
         x = np.asarray(x, dtype=np.float64)
@@ -653,10 +655,11 @@ class Problem:
         k = int(index)
         if k < 0:
             self._last_cost = None
-            return -1, math.nan, math.nan
+            return -1, None, math.nan, math.nan
         weights = (float(penalty[0]), float(penalty[1]))
-        self._last_cost = _CostPoint(x + 2.0**-k * step, masks, near, weights, float(total))
-        return k, float(total), float(objective)
+        point = x + LINE_SEARCH_FRACTIONS[k] * step
+        self._last_cost = _CostPoint(point, masks, near, weights, float(total))
+        return k, point.copy(), float(total), float(objective)
 
     def linearize_with_near_rows(
         self, x: np.ndarray, penalty: tuple[float, float], near: float
@@ -976,8 +979,9 @@ def _cost_impl(spec, tables, stages, x, penalty, near, bound, data, shared):
     return evaluate(0, [None] * len(spec), {}, None)
 
 
-#: Trials of :meth:`Problem.line_search`: step fractions 1, 1/2, ..., 1/64.
+#: Trials of :meth:`Problem.line_search`, and their step fractions 1, 1/2, ..., 1/64.
 LINE_SEARCH_TRIALS = 7
+LINE_SEARCH_FRACTIONS = tuple(0.5**k for k in range(LINE_SEARCH_TRIALS))
 
 
 def _line_search_impl(spec, tables, stages, x, step, bounds, trials, penalty, near, data, shared):
