@@ -15,6 +15,7 @@ per instance and scattered into a sparsity pattern computed once.
 from __future__ import annotations
 
 import dataclasses
+import hashlib
 import math
 import time
 from collections.abc import Callable, Sequence
@@ -346,10 +347,11 @@ class Problem:
         active_instances = sum(f.instances for f, s in zip(self.families, self._spec, strict=True) if s[3])
         self._no_masks = jax.device_put(np.zeros((2, active_instances), dtype=bool))
         spec, tables, modelled, size, nnz = self._spec, self._tables, self._modelled, self.size, self.hessian_nnz
+        keeps = self._scatter_keep
 
         def linearize_kernel(x, penalty, buffers, masks):
             data, scatter, _ = packed.unpack(buffers)
-            return _linearize_impl(spec, x, penalty, data, scatter, masks[0], size, nnz)
+            return _linearize_impl(spec, keeps, x, penalty, data, scatter, masks[0], size, nnz)
 
         stages = _cost_stages(self.families, tables[1])
 
@@ -406,20 +408,34 @@ class Problem:
         self.hessian_indptr = np.searchsorted(hessian_cols, np.arange(n + 1)).astype(np.int32)
         self.hessian_nnz = int(unique.size)
         self.diagonal_positions = inverse[total:].astype(np.int32)
-        # Block entries above the diagonal scatter to index nnz, which the
-        # scatter drops (cheaper than gathering the lower half first).
+        # Block entries above the diagonal go to index nnz (for the host's
+        # step-model blocks, ``_run_targets``, and where a run's entry is
+        # above the diagonal though another run's is not).
         targets: list[np.ndarray] = []
         for lower, off in zip(positions, offsets, strict=True):
             target = np.full(lower.size, self.hessian_nnz, dtype=np.int32)
             target[lower] = inverse[off : off + int(lower.sum())]
             targets.append(target)
-        # Host (NumPy) arrays: the kernels read them packed into device
-        # buffers (``PackedTree`` in ``__init__``), the only transfer.
-        # Unsigned: JAX wraps negative indices of a signed array with a select
-        # per element (73,000 for wall.yaml's velocity family); these are never negative.
-        self._scatter = tuple(
-            (f.indices[::run].astype(np.uint32), target.reshape(f.instances // run, -1).astype(np.uint32))
+        # The kernels scatter only the block entries on or below the diagonal
+        # for some run (``_scatter_keep``, static: about half of each L x L
+        # block, the same half for every run of the built-in families), into
+        # J^T J data with one extra slot, nnz, for the others; the relative
+        # order of the scattered entries is unchanged, so are the sums.
+        run_targets = [
+            target.reshape(f.instances // run, -1)
             for f, run, target in zip(self.families, self._runs, targets, strict=True)
+        ]
+        self._scatter_keep = tuple(
+            np.flatnonzero((target != self.hessian_nnz).any(axis=0)).astype(np.int32) for target in run_targets
+        )
+        # Host (NumPy) arrays: the kernels read them packed into device
+        # buffers (``PackedTree`` in ``__init__``), the only transfer. Never
+        # negative nor out of range: the kernels scatter with
+        # ``jax.lax.scatter_add`` (:func:`_scatter_add`), without the index
+        # conversion and the select per element that ``.at[].add`` adds.
+        self._scatter = tuple(
+            (f.indices[::run].astype(np.int32), target[:, keep])
+            for f, run, target, keep in zip(self.families, self._runs, run_targets, self._scatter_keep, strict=True)
         )
         self._data = tuple(
             # The weight travels as an argument, not a baked constant, so a
@@ -433,10 +449,7 @@ class Problem:
         # Per family and run of instances, where its L x L Jacobian block goes
         # in the J^T J data (``hessian_nnz`` above the diagonal), for the
         # step model's host-side blocks (:meth:`_near_rows`).
-        self._run_targets = tuple(
-            target.reshape(f.instances // run, -1)
-            for f, run, target in zip(self.families, self._runs, targets, strict=True)
-        )
+        self._run_targets = tuple(run_targets)
         self._spec = tuple(
             (
                 f.residual,
@@ -547,6 +560,9 @@ class Problem:
             self.hessian_nnz,
             self._table_shapes,
             ROW_BLOCK,
+            # The scattered block entries are baked into the kernel and follow
+            # from the index values, which the shapes below do not show.
+            hashlib.sha256(b"".join(keep.tobytes() for keep in self._scatter_keep)).hexdigest(),
         ]
         for fam, (idx, params, _) in zip(self.families, self._data, strict=True):
             leaves = [(tuple(a.shape), str(a.dtype)) for a in jax.tree_util.tree_leaves(params)]
@@ -753,6 +769,16 @@ class Problem:
         return details
 
 
+def take(array: jax.Array, indices: jax.Array) -> jax.Array:
+    """``array[indices]`` (along the first axis) for traced indices known to be in range.
+
+    Plain indexing wraps negative indices with a select per element; the
+    kernels' gather indices come from the problem's analysis or from
+    ``jnp.nonzero`` and are never negative nor out of range.
+    """
+    return array.at[indices].get(mode="promise_in_bounds", wrap_negative_indices=False)
+
+
 def _family_terms(residual, kind, weight, mode, x, penalty, idx, params):
     """Values, scaled residuals and their Jacobian for one family."""
 
@@ -761,10 +787,10 @@ def _family_terms(residual, kind, weight, mode, x, penalty, idx, params):
         return value, value
 
     if callable(mode):
-        value, jac = jax.vmap(mode)(x[idx], params)  # pyright: ignore[reportGeneralTypeIssues]
+        value, jac = jax.vmap(mode)(take(x, idx), params)  # pyright: ignore[reportGeneralTypeIssues]
     else:
         differentiate = jax.jacfwd if mode == "fwd" else jax.jacrev
-        jac, value = jax.vmap(differentiate(with_aux, has_aux=True))(x[idx], params)
+        jac, value = jax.vmap(differentiate(with_aux, has_aux=True))(take(x, idx), params)
     if kind == "objective":
         scale = jnp.sqrt(weight)
         return value, scale * value, scale * jac
@@ -787,23 +813,47 @@ def _active_capacity(family: ResidualFamily) -> int:
     return capacity if capacity < family.instances else 0
 
 
-def _accumulate(terms, grad, hess, run_idx, target, violated_rows=None):
+_SCATTER_1D = jax.lax.ScatterDimensionNumbers(
+    update_window_dims=(), inserted_window_dims=(0,), scatter_dims_to_operand_dims=(0,)
+)
+
+
+def _scatter_add(operand, indices, updates):
+    """``operand.at[indices].add(updates)`` for indices known in range, in the given order.
+
+    ``.at[].add`` converts the indices and wraps negative ones with a select
+    per element; these come from the problem's analysis and are never out
+    of range, so the scatter is promised in bounds.
+    """
+    return jax.lax.scatter_add(
+        operand,
+        indices.reshape(-1, 1),
+        updates.reshape(-1),
+        _SCATTER_1D,
+        indices_are_sorted=False,
+        unique_indices=False,
+        mode=jax.lax.GatherScatterMode.PROMISE_IN_BOUNDS,
+    )
+
+
+def _accumulate(terms, grad, hess, run_idx, target, keep, violated_rows=None):
     """Add one family's J^T r and J^T J blocks; rows of runs of instances are stacked first.
 
-    ``violated_rows`` ([runs, rows] booleans, one instance per run): J^T J
-    sums only these rows (:func:`_violated_row_blocks`).
+    ``keep``: the block entries scattered (flat positions in L x L, static),
+    ``target`` their places in ``hess`` (nnz, its last slot, where a run's
+    entry is above the diagonal). ``violated_rows`` ([runs, rows] booleans,
+    one instance per run): J^T J sums only these rows (:func:`_violated_row_blocks`).
     """
     _value, r, jac = terms
     runs, local = run_idx.shape
     r = r.reshape(runs, -1)
     jac = jac.reshape(runs, -1, local)
-    grad = grad.at[run_idx].add(jnp.einsum("im,iml->il", r, jac))
+    grad = _scatter_add(grad, run_idx, jnp.einsum("im,iml->il", r, jac))
     if violated_rows is None:
         blocks = jnp.einsum("iml,imk->ilk", jac, jac)
     else:
         blocks = _violated_row_blocks(jac, violated_rows)
-    # Entries above the diagonal go to index nnz, which the scatter drops.
-    hess = hess.at[target.reshape(-1)].add(blocks.reshape(-1), mode="drop")
+    hess = _scatter_add(hess, target, blocks.reshape(runs, local * local)[:, keep])
     return jnp.sum(r * r), grad, hess
 
 
@@ -852,7 +902,7 @@ def _violated_row_blocks(jac, violated_rows):
 
 
 def _active_set_terms(
-    residual, kind, weight, mode, capacity, run, violated, x, penalty, idx, params, grad, hess, target
+    residual, kind, weight, mode, capacity, run, violated, x, penalty, idx, params, grad, hess, target, keep
 ):
     """Linearize only the instances with a violated row, ``capacity`` at a time.
 
@@ -873,14 +923,16 @@ def _active_set_terms(
         c, cost, worst, grad, hess = state
         active = jax.lax.dynamic_slice(order, (c * capacity,), (capacity,))
         valid = (c * capacity + jnp.arange(capacity) < count)[:, None]
-        sub = jax.tree_util.tree_map(lambda a: a[active], params)
-        chunk_value, r, jac = _family_terms(residual, kind, weight, mode, x, penalty, idx[active], sub)
+        sub = jax.tree_util.tree_map(lambda a: take(a, active), params)
+        chunk_value, r, jac = _family_terms(residual, kind, weight, mode, x, penalty, take(idx, active), sub)
         r, jac = jnp.where(valid, r, 0.0), jnp.where(valid[:, :, None], jac, 0.0)
         # Satisfied instances add no violation, so the largest is among these.
         worst = jnp.maximum(worst, jnp.max(jnp.where(valid, jnp.maximum(0.0, -chunk_value), 0.0)))
         rows = valid & _violated_mask(chunk_value)
         # Each active instance is a run of its own, with its run's targets.
-        part, grad, hess = _accumulate((chunk_value, r, jac), grad, hess, idx[active], target[active // run], rows)
+        part, grad, hess = _accumulate(
+            (chunk_value, r, jac), grad, hess, take(idx, active), take(target, active // run), keep, rows
+        )
         return c + 1, cost + part, worst, grad, hess
 
     state = (jnp.zeros((), jnp.int32), jnp.zeros(()), jnp.zeros(()), grad, hess)
@@ -888,24 +940,39 @@ def _active_set_terms(
     return cost, grad, hess, worst
 
 
-def _linearize_impl(spec, x, penalty, data, scatter, violated, size, nnz):
+def _linearize_impl(spec, keeps, x, penalty, data, scatter, violated, size, nnz):
     cost = jnp.zeros(())
     grad = jnp.zeros(size)
-    hess = jnp.zeros(nnz)
+    # One slot more: nnz takes the block entries above the diagonal.
+    hess = jnp.zeros(nnz + 1)
     raw = []
     masks = _family_masks(violated, spec, data)
-    for (residual, kind, mode, capacity, run, _), (idx, params, weight), (run_idx, target) in zip(
-        spec, data, scatter, strict=True
+    for (residual, kind, mode, capacity, run, _), keep, (idx, params, weight), (run_idx, target) in zip(
+        spec, keeps, data, scatter, strict=True
     ):
         if capacity:
             part, grad, hess, violation = _active_set_terms(
-                residual, kind, weight, mode, capacity, run, next(masks), x, penalty, idx, params, grad, hess, target
+                residual,
+                kind,
+                weight,
+                mode,
+                capacity,
+                run,
+                next(masks),
+                x,
+                penalty,
+                idx,
+                params,
+                grad,
+                hess,
+                target,
+                keep,
             )
             cost = cost + part
             raw.append(violation)
             continue
         terms = _family_terms(residual, kind, weight, mode, x, penalty, idx, params)
-        part, grad, hess = _accumulate(terms, grad, hess, run_idx, target)
+        part, grad, hess = _accumulate(terms, grad, hess, run_idx, target, keep)
         cost = cost + part
         value = terms[0]
         if kind == "equality":
@@ -915,7 +982,7 @@ def _linearize_impl(spec, x, penalty, data, scatter, violated, size, nnz):
         else:
             raw.append(jnp.zeros(()))
     # One vector, one transfer to the host: cost, per-family violations, J^T r, J^T J.
-    return jnp.concatenate([cost[None], jnp.stack(raw), grad, hess])
+    return jnp.concatenate([cost[None], jnp.stack(raw), grad, hess[:nnz]])
 
 
 def _cost_impl(spec, tables, stages, x, penalty, near, bound, data, shared):
@@ -946,16 +1013,20 @@ def _cost_impl(spec, tables, stages, x, penalty, near, bound, data, shared):
         stage = order[position]
         members = [k for k in range(len(spec)) if stages[k] == stage]
         if values is None and any(reads[k] for k in members):
-            values = [jax.vmap(fn)(x[idx], params) for fn, (idx, params) in zip(functions, table_data, strict=True)]
+            values = [
+                jax.vmap(fn)(take(x, idx), params) for fn, (idx, params) in zip(functions, table_data, strict=True)
+            ]
         parts, masks = list(parts), dict(masks)
         for k in members:
             (_, kind, _, capacity, _, batch), (idx, params, weight) = spec[k], data[k]
             if reads[k]:
                 assert values is not None  # computed above for the first stage that reads them
                 rows = family_rows[k]
-                value = batch(x[idx], params, tuple(values[t][r] for t, r in zip(reads[k], rows, strict=True)))
+                value = batch(
+                    take(x, idx), params, tuple(take(values[t], r) for t, r in zip(reads[k], rows, strict=True))
+                )
             else:
-                value = batch(x[idx], params)
+                value = batch(take(x, idx), params)
             if capacity:
                 masks[k] = (jnp.any(_violated_mask(value), axis=1), jnp.any(_near_mask(value, near), axis=1))
             parts[k] = _family_cost(kind, weight, penalty, value)
@@ -1103,8 +1174,8 @@ def _near_chunks(residual, mode, x, idx, params, mask):
     order = jnp.nonzero(mask, size=chunk * NEAR_CHUNKS, fill_value=0)[0]
 
     def terms(picked):
-        sub = jax.tree_util.tree_map(lambda a: a[picked], params)
-        value, _, jac = _family_terms(residual, "objective", 1.0, mode, x, None, idx[picked], sub)
+        sub = jax.tree_util.tree_map(lambda a: take(a, picked), params)
+        value, _, jac = _family_terms(residual, "objective", 1.0, mode, x, None, take(idx, picked), sub)
         return value, jac
 
     value_shape, jac_shape = jax.eval_shape(terms, order[:chunk])

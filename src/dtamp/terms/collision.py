@@ -79,7 +79,7 @@ from dtamp._collision import (
 from dtamp._collision_model import collision_model, point_box_distance_np
 from dtamp._robot import RobotModel, random_configurations
 from dtamp._rotations import rotvec_to_matrix
-from dtamp._transcription import ResidualFamily, SharedTable, TranscriptionContext, register_term
+from dtamp._transcription import ResidualFamily, SharedTable, TranscriptionContext, register_term, take
 from dtamp.terms import _kinematics
 from dtamp.terms._common import with_value
 
@@ -197,7 +197,7 @@ def _culled_distances(
     def chunk(state):
         c, values = state
         picked = jax.lax.dynamic_slice(order, (c * capacity,), (capacity,))
-        exact = jax.vmap(fn)(flat[picked], constants[picked % count])
+        exact = jax.vmap(fn)(take(flat, picked), take(constants, picked % count))
         valid = c * capacity + jnp.arange(capacity) < found
         # Padding goes out of range and is dropped.
         return c + 1, values.at[jnp.where(valid, picked, total)].set(exact, mode="drop")
