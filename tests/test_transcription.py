@@ -242,3 +242,41 @@ def test_violated_row_blocks_sum_exactly_the_violated_rows(violated_per_instance
     kept = np.where(violated[:, :, None], jac, 0.0)
     expected = np.einsum("iml,imk->ilk", kept, kept)
     np.testing.assert_allclose(np.asarray(blocks), expected, rtol=1e-13, atol=1e-13)
+
+
+def test_gauss_newton_matrix_when_instances_gather_in_different_orders():
+    """A block entry below the diagonal for one instance and above it for another still lands once.
+
+    The kernels scatter only the block entries on or below the diagonal for
+    some run; a user family whose instances gather their variables in
+    different orders has entries of both kinds at one block position.
+    """
+    from dtamp._transcription import Problem, ResidualFamily
+
+    base = dtamp.build_problem(dtamp.load_scene(SCENES / "paper" / "chain_1.yaml"))
+
+    def residual(local, p):
+        return jnp.stack([local[0] * local[1] + p, jnp.sin(local[2]) - local[0] ** 2, local[1] * local[2]])
+
+    family = ResidualFamily(
+        name="mixed_order",
+        kind="objective",
+        residual=residual,
+        indices=np.array([[0, 5, 9], [9, 5, 0], [3, 11, 7]]),
+        params=np.array([0.5, -1.0, 2.0]),
+        weight=2.0,
+    )
+    problem = Problem(base.scene, [family], base.context)
+    # Every position of the 3 x 3 block is below the diagonal for some instance.
+    assert problem._scatter_keep[0].size == 9
+    x = np.random.default_rng(3).normal(size=problem.size)
+    _, grad, hess, _ = problem.linearize(x, (1.0, 1.0))
+
+    def stacked(xx):
+        return jnp.sqrt(2.0) * jax.vmap(residual)(xx[family.indices], jnp.asarray(family.params)).reshape(-1)
+
+    r = np.asarray(stacked(jnp.asarray(x)))
+    jac = np.asarray(jax.jacfwd(stacked)(jnp.asarray(x)))
+    np.testing.assert_allclose(grad, jac.T @ r, rtol=1e-12, atol=1e-12)
+    dense = scipy.sparse.csc_matrix((hess, problem.hessian_rows, problem.hessian_indptr), shape=(problem.size,) * 2)
+    np.testing.assert_allclose(dense.toarray(), np.tril(jac.T @ jac), rtol=1e-12, atol=1e-12)
