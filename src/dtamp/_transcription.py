@@ -520,18 +520,7 @@ class Problem:
             self._kernel_key(),
             {
                 "linearize": (self._linearize, (x, penalty, self._buffers, self._no_masks)),
-                "cost": (
-                    self._cost,
-                    (
-                        x,
-                        x,
-                        jnp.zeros(LINE_SEARCH_TRIALS),
-                        jnp.ones((), jnp.int32),
-                        penalty,
-                        jnp.zeros(()),
-                        self._buffers,
-                    ),
-                ),
+                "cost": (self._cost, self._cost_arguments(x, x, np.zeros(LINE_SEARCH_TRIALS), 1, (1.0, 1.0), 0.0)),
             },
         )
         if loaded is not None:
@@ -618,20 +607,27 @@ class Problem:
         """
         x = np.asarray(x, dtype=np.float64)
         bounds = np.full(LINE_SEARCH_TRIALS, bound, dtype=np.float64)
-        costs, masks = self._cost(
-            self._negative_zeros,
-            x,
+        costs, masks = self._cost(*self._cost_arguments(self._negative_zeros, x, bounds, 1, penalty, near))
+        _, total, objective, exceeded = (float(c) for c in np.asarray(costs))
+        # A partial evaluation has no instance masks for the linearization.
+        self._last_cost = None if exceeded else self._cost_point(x.copy(), masks, near, penalty, total)
+        return total, objective
+
+    def _cost_arguments(self, start, step, bounds, trials: int, penalty, near: float) -> tuple:
+        """The cost kernel's arguments: trials ``start + 2^-k step`` against ``bounds``."""
+        return (
+            start,
+            step,
             bounds,
-            np.int32(1),
+            np.int32(trials),
             np.asarray(penalty, dtype=np.float64),
             np.float64(near),
             self._buffers,
         )
-        _, total, objective, exceeded = (float(c) for c in np.asarray(costs))
-        weights = (float(penalty[0]), float(penalty[1]))
-        # A partial evaluation has no instance masks for the linearization.
-        self._last_cost = None if exceeded else _CostPoint(x.copy(), masks, near, weights, total)
-        return total, objective
+
+    @staticmethod
+    def _cost_point(point: np.ndarray, masks: Any, near: float, penalty, total: float) -> _CostPoint:
+        return _CostPoint(point, masks, near, (float(penalty[0]), float(penalty[1])), float(total))
 
     def line_search(
         self, x: np.ndarray, step: np.ndarray, bounds: np.ndarray, penalty: tuple[float, float], near: float = 0.0
@@ -658,23 +654,14 @@ class Problem:
         bounds = np.asarray(bounds, dtype=np.float64)
         if bounds.shape != (LINE_SEARCH_TRIALS,):
             raise ValueError(f"line_search: {bounds.shape} bounds, expected ({LINE_SEARCH_TRIALS},)")
-        result, masks = self._cost(
-            x,
-            step,
-            bounds,
-            np.int32(LINE_SEARCH_TRIALS),
-            np.asarray(penalty, dtype=np.float64),
-            np.float64(near),
-            self._buffers,
-        )
+        result, masks = self._cost(*self._cost_arguments(x, step, bounds, LINE_SEARCH_TRIALS, penalty, near))
         index, total, objective, _ = np.asarray(result)
         k = int(index)
         if k < 0:
             self._last_cost = None
             return -1, None, math.nan, math.nan
-        weights = (float(penalty[0]), float(penalty[1]))
         point = x + LINE_SEARCH_FRACTIONS[k] * step
-        self._last_cost = _CostPoint(point, masks, near, weights, float(total))
+        self._last_cost = self._cost_point(point, masks, near, penalty, total)
         return k, point.copy(), float(total), float(objective)
 
     def linearize_with_near_rows(
