@@ -38,8 +38,13 @@ _INNER_DECREASE = 1e-3
 
 @functools.lru_cache(maxsize=64)
 def _lower_pairs(size: int) -> tuple[np.ndarray, np.ndarray]:
-    """The pairs (i, j), i >= j, of a block of ``size`` variables."""
+    """The pairs (i, j), i >= j, of a block of ``size`` variables (``NearRows.lower_targets``' order)."""
     return np.tril_indices(size)
+
+
+def _offsets(lengths: Sequence[np.ndarray]) -> np.ndarray:
+    """CSR/CSC pointers (int32) for rows or columns of the concatenated ``lengths``."""
+    return np.concatenate([np.zeros(1, dtype=np.int32), np.cumsum(np.concatenate(lengths), dtype=np.int32)])
 
 
 class _Rows:
@@ -58,8 +63,8 @@ class _Rows:
     def __init__(self, near: Sequence[NearRows], mu: float, size: int, nnz: int):
         # Each list starts with an empty part, so that no rows concatenate too.
         values, weights, in_hessian = [np.zeros(0)], [np.zeros(0)], [np.zeros(0, dtype=bool)]
-        jacobians, columns, row_lengths = [np.zeros(0)], [np.zeros(0, dtype=np.int64)], [np.zeros(0, dtype=np.int64)]
-        products, targets, block_lengths = [np.zeros(0)], [np.zeros(0, dtype=np.int64)], [np.zeros(0, dtype=np.int64)]
+        jacobians, columns, row_lengths = [np.zeros(0)], [np.zeros(0, dtype=np.int32)], [np.zeros(0, dtype=np.int32)]
+        products, targets, block_lengths = [np.zeros(0)], [np.zeros(0, dtype=np.int32)], [np.zeros(0, dtype=np.int32)]
         for part in near:
             instance, row = np.nonzero(part.rows)
             count, local = instance.size, part.indices.shape[1]
@@ -69,25 +74,25 @@ class _Rows:
             in_hessian.append(np.full(count, part.in_hessian))
             jacobians.append(jacobian.reshape(-1))
             columns.append(part.indices[instance].reshape(-1))
-            row_lengths.append(np.full(count, local))
-            # Local pairs i >= j: the entry (i, j) or (j, i) in the lower
-            # triangle of J^T J is stored; the other one targets nnz.
+            row_lengths.append(np.full(count, local, dtype=np.int32))
             first, second = _lower_pairs(local)
-            lower = np.minimum(part.targets[:, first * local + second], part.targets[:, second * local + first])
-            products.append((jacobian[:, first] * jacobian[:, second]).reshape(-1))
-            targets.append(lower[instance].reshape(-1))
-            block_lengths.append(np.full(count, first.size))
+            products.append((jacobian.take(first, axis=1) * jacobian.take(second, axis=1)).reshape(-1))
+            targets.append(part.lower_targets[instance].reshape(-1))
+            block_lengths.append(np.full(count, first.size, dtype=np.int32))
         self.values = np.concatenate(values)
         self.weight = np.concatenate(weights)
         self.in_hessian = np.concatenate(in_hessian)
         self.count = self.values.size
-        data, indices = np.concatenate(jacobians), np.concatenate(columns)
-        indptr = np.concatenate([[0], np.cumsum(np.concatenate(row_lengths))])
+        # 32-bit indices throughout: SciPy then takes them as they are
+        # instead of scanning them for the index type (half of this
+        # constructor's time with 64-bit ones).
+        data, indices = np.concatenate(jacobians), np.concatenate(columns).astype(np.int32, copy=False)
+        indptr = _offsets(row_lengths)
         self.jacobian = sp.csr_matrix((data, indices, indptr), shape=(self.count, size))
         self.transpose = sp.csc_matrix((data, indices, indptr), shape=(size, self.count))
-        block_indptr = np.concatenate([[0], np.cumsum(np.concatenate(block_lengths))])
         self.blocks = sp.csc_matrix(
-            (np.concatenate(products), np.concatenate(targets), block_indptr), shape=(nnz, self.count)
+            (np.concatenate(products), np.concatenate(targets).astype(np.int32, copy=False), _offsets(block_lengths)),
+            shape=(nnz, self.count),
         )
 
     def violation(self, step: np.ndarray) -> np.ndarray:

@@ -165,8 +165,10 @@ class NearRows:
     jacobian: np.ndarray
     #: [n, L] the gathered variables.
     indices: np.ndarray
-    #: [n, L * L] where each block entry goes in the J^T J data (nnz: dropped).
-    targets: np.ndarray
+    #: [n, L (L + 1) / 2] where the block entries of the local pairs (i, j),
+    #: i >= j (``numpy.tril_indices(L)``), go in the lower triangle of the
+    #: J^T J data: the position of (i, j) or of (j, i), whichever is stored.
+    lower_targets: np.ndarray
     #: [n, m] the modelled rows: violated, or a collision row within ``near``.
     rows: np.ndarray
     #: Whether the rows' Gauss-Newton terms are in the linearization's
@@ -450,6 +452,7 @@ class Problem:
         # in the J^T J data (``hessian_nnz`` above the diagonal), for the
         # step model's host-side blocks (:meth:`_near_rows`).
         self._run_targets = tuple(run_targets)
+        self._lower_target_cache: dict[int, np.ndarray] = {}
         self._spec = tuple(
             (
                 f.residual,
@@ -718,13 +721,28 @@ class Problem:
                     instances=instances,
                     values=value,
                     jacobian=jac[:count].reshape(count, value.shape[1], -1),
-                    indices=fam.indices[instances].astype(np.int64),
-                    targets=self._run_targets[k][instances // self._runs[k]].astype(np.int64),
+                    indices=fam.indices[instances],
+                    lower_targets=self._lower_targets(k)[instances // self._runs[k]],
                     rows=rows,
                     in_hessian=not self._spec[k][3],
                 )
             )
         return out
+
+    def _lower_targets(self, k: int) -> np.ndarray:
+        """Per run of family ``k``, the J^T J data positions of its local pairs i >= j (:class:`NearRows`).
+
+        Built on first use, from ``_run_targets``: of the entries (i, j) and
+        (j, i) one is stored, and the other targets ``nnz``, the largest.
+        """
+        cached = self._lower_target_cache.get(k)
+        if cached is None:
+            targets = self._run_targets[k]
+            local = self.families[k].indices.shape[1]
+            first, second = np.tril_indices(local)
+            cached = np.minimum(targets[:, first * local + second], targets[:, second * local + first])
+            self._lower_target_cache[k] = cached
+        return cached
 
     def _violations(self, raw: np.ndarray) -> dict[str, float]:
         result: dict[str, float] = {}
