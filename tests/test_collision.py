@@ -437,6 +437,38 @@ def test_line_search_kernel_takes_the_trial_the_cost_calls_would_take():
         assert viol_a == pytest.approx(viol_r)
 
 
+def test_evaluations_are_reused_only_at_the_same_point_weights_and_near_distance():
+    """``Problem.cost`` and ``Problem.linearize`` return their last numbers again
+    only for the same point, penalty weights (and ``near``): bitwise those of a
+    fresh problem's evaluation; a change of any of them evaluates anew."""
+    scene = dtamp.load_scene(REPO / "scenes" / "paper" / "chain_1.yaml")
+    problem, reference = dtamp.build_problem(scene), dtamp.build_problem(scene)
+    penalty, grown = (1e3, 1e6), (3e3, 3e6)
+    rng = np.random.default_rng(5)
+    x = initial_guess(problem)
+    step = rng.normal(0.0, 0.1, x.size)
+    bounds = np.full(transcription.LINE_SEARCH_TRIALS, np.inf)
+    k, point, total, objective = problem.line_search(x, step, bounds, penalty)
+    assert k == 0
+    # The accepted trial's evaluation, reused: bitwise a fresh one.
+    assert problem.cost(point, penalty) == reference.cost(point, penalty) == (total, objective)
+    assert problem.cost(point, grown) == reference.cost(point, grown) != (total, objective)
+    assert problem.cost(point, penalty, 0.005) == reference.cost(point, penalty, 0.005)
+    moved = point.copy()
+    moved[0] = np.nextafter(moved[0], np.inf)
+    assert problem.cost(moved, penalty) == reference.cost(moved, penalty)
+
+    def same(a, b):
+        return a[0] == b[0] and np.array_equal(a[1], b[1]) and np.array_equal(a[2], b[2]) and a[3] == b[3]
+
+    first = problem.linearize(point, penalty)
+    assert same(problem.linearize(point, penalty), first)
+    assert same(first, reference.linearize(point, penalty))
+    other = problem.linearize(point, grown)
+    assert same(other, reference.linearize(point, grown)) and not same(other, first)
+    assert same(problem.linearize(moved, penalty), reference.linearize(moved, penalty))
+
+
 def test_shared_robot_geometry_gives_the_same_cost():
     """The cost reads each robot's world geometry from one table per model
     (``SharedTable``); a wrong row would give another robot's or another

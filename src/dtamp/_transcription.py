@@ -186,6 +186,8 @@ class _CostPoint(NamedTuple):
     near: float
     penalty: tuple[float, float]
     total: float
+    #: The objective part (NaN where the evaluation was a line search's cut-short trial).
+    objective: float
 
 
 @dataclasses.dataclass(frozen=True, eq=False)
@@ -380,6 +382,8 @@ class Problem:
         # evaluating those families' values again. Also the instances with a
         # row within ``near`` of its bound, and the penalty and cost there.
         self._last_cost: _CostPoint | None = None
+        # The last linearization: point, penalty weights, the masks it used and its results.
+        self._last_linearization: tuple[np.ndarray, tuple[float, float], Any, tuple] | None = None
 
     # -- structure ---------------------------------------------------------
     def _analyse(self) -> None:
@@ -580,8 +584,16 @@ class Problem:
         if self._last_cost is None or not np.array_equal(self._last_cost.x, x):
             self.cost(x, penalty)
         assert self._last_cost is not None
-        packed = self._linearize(x, np.asarray(penalty, dtype=np.float64), self._buffers, self._last_cost.masks)
-        cost, raw, grad, hess = self._split_linearization(packed)
+        key = (float(penalty[0]), float(penalty[1]))
+        last = self._last_linearization
+        if last is not None and last[1] == key and last[2] is self._last_cost.masks and np.array_equal(last[0], x):
+            # The same point, weights and masks: the same numbers (the warm-up's
+            # last linearization is the main stage's first).
+            cost, grad, hess, raw = last[3]
+        else:
+            packed = self._linearize(x, np.asarray(penalty, dtype=np.float64), self._buffers, self._last_cost.masks)
+            cost, raw, grad, hess = self._split_linearization(packed)
+            self._last_linearization = (x.copy(), key, self._last_cost.masks, (cost, grad, hess, raw))
         return cost, grad, hess, self._violations(raw)
 
     def _split_linearization(self, packed: jax.Array) -> tuple[float, np.ndarray, np.ndarray, np.ndarray]:
@@ -609,11 +621,22 @@ class Problem:
         (:meth:`line_search`).
         """
         x = np.asarray(x, dtype=np.float64)
+        last = self._last_cost
+        if (
+            math.isinf(bound)
+            and last is not None
+            and last.near == near
+            and last.penalty == (float(penalty[0]), float(penalty[1]))
+            and np.array_equal(last.x, x)
+        ):
+            # Evaluated already (the accepted trial of the last line search,
+            # or this same call): the kernel would return the same numbers.
+            return last.total, last.objective
         bounds = np.full(LINE_SEARCH_TRIALS, bound, dtype=np.float64)
         costs, masks = self._cost(*self._cost_arguments(self._negative_zeros, x, bounds, 1, penalty, near))
         _, total, objective, exceeded = (float(c) for c in np.asarray(costs))
         # A partial evaluation has no instance masks for the linearization.
-        self._last_cost = None if exceeded else self._cost_point(x.copy(), masks, near, penalty, total)
+        self._last_cost = None if exceeded else self._cost_point(x.copy(), masks, near, penalty, total, objective)
         return total, objective
 
     def _cost_arguments(self, start, step, bounds, trials: int, penalty, near: float) -> tuple:
@@ -629,8 +652,8 @@ class Problem:
         )
 
     @staticmethod
-    def _cost_point(point: np.ndarray, masks: Any, near: float, penalty, total: float) -> _CostPoint:
-        return _CostPoint(point, masks, near, (float(penalty[0]), float(penalty[1])), float(total))
+    def _cost_point(point: np.ndarray, masks: Any, near: float, penalty, total: float, objective: float) -> _CostPoint:
+        return _CostPoint(point, masks, near, (float(penalty[0]), float(penalty[1])), float(total), float(objective))
 
     def line_search(
         self, x: np.ndarray, step: np.ndarray, bounds: np.ndarray, penalty: tuple[float, float], near: float = 0.0
@@ -664,7 +687,7 @@ class Problem:
             self._last_cost = None
             return -1, None, math.nan, math.nan
         point = x + LINE_SEARCH_FRACTIONS[k] * step
-        self._last_cost = self._cost_point(point, masks, near, penalty, total)
+        self._last_cost = self._cost_point(point, masks, near, penalty, total, objective)
         return k, point.copy(), float(total), float(objective)
 
     def linearize_with_near_rows(
