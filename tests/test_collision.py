@@ -354,6 +354,8 @@ def test_active_set_linearization_equals_the_full_one(monkeypatch):
     x0 = initial_guess(active)
     branches = set()
     stopped_after_environment = False
+    stages = transcription._cost_stages(active.families, active._tables[1])
+    assert set(stages) >= {0, 1, 2}
     for scale in (0.01, 0.3, 1.0):
         x = x0 + rng.normal(0.0, scale, x0.size)
         violated = 0
@@ -373,9 +375,15 @@ def test_active_set_linearization_equals_the_full_one(monkeypatch):
         assert active.cost(x, (1e3, 1e6), bound=total) == (total, objective)
         partial, no_objective = active.cost(x, (1e3, 1e6), bound=-1.0)  # stops after stage 0
         assert -1.0 < partial <= total and np.isnan(no_objective)
-        if not violated:  # the skipped part is the collision families' (0 here)
-            assert partial == total
-        # Past stage 0: it stops after the environment families or completes.
+        # Stage 0 is the cheap inequality families: their parts' sum.
+        first_stage = 0.0
+        for fam, (idx, params, weight), stage in zip(active.families, active._data, stages, strict=True):
+            if stage == 0:
+                assert fam.kind == "inequality" and not fam.active_fraction
+                values = np.asarray(compiled_batch(fam.residual)(jnp.asarray(x)[idx], params))
+                first_stage += weight * 1e6 * float(np.sum(np.maximum(0.0, -values) ** 3))
+        assert partial == pytest.approx(first_stage, rel=1e-12, abs=1e-300)
+        # Past stage 0: it stops at a later stage or completes.
         later, later_objective = active.cost(x, (1e3, 1e6), bound=partial)
         if np.isnan(later_objective):
             stopped_after_environment = True

@@ -134,10 +134,12 @@ class ResidualFamily:
     #: instance ([I] ints): it is then called as ``batch_residual(locals,
     #: params, values)`` with ``values`` the tuple of gathered [I, D] rows.
     shared: tuple[tuple[SharedTable, np.ndarray], ...] = ()
-    #: In a bounded cost evaluation (the line search's trials), evaluate
-    #: this active-set family before the others, so that a trial it already
-    #: puts above the bound skips them (:func:`_cost_stages`).
-    screen_first: bool = False
+    #: Where a bounded cost evaluation (the line search's trials) takes this
+    #: active-set family (:func:`_cost_stages`): 2 (the robots against
+    #: obstacles and the floor) right after the cheap inequality families,
+    #: 1 (robot against robot) after the other cheap families, 0 last. A
+    #: trial the families evaluated so far put above its bound skips the rest.
+    screen: int = 0
 
     @property
     def instances(self) -> int:
@@ -568,7 +570,7 @@ class Problem:
                     fam.kind,
                     fam.key,
                     fam.active_fraction,
-                    fam.screen_first,
+                    fam.screen,
                     fam.batch_residual is not None,
                     tuple((t.key, rows.shape) for t, rows in fam.shared),
                     tuple(idx.shape),
@@ -613,8 +615,8 @@ class Problem:
         below ``near``, for :meth:`linearize_with_near_rows` at this point.
         ``bound``: for a caller that only needs to know whether the cost
         exceeds it (the line search). The families are evaluated in stages
-        (:func:`_cost_stages`: those outside the active set, then the
-        ``screen_first`` ones, then the rest); when the families evaluated so
+        (:func:`_cost_stages`: the cheap inequality families first, the
+        robots' collision families last); when the families evaluated so
         far already sum to more, the later stages are skipped, and the result
         is that partial sum, a lower bound of the cost above ``bound``, with a
         NaN objective. It is the line-search kernel's evaluation of one trial
@@ -1117,15 +1119,26 @@ def _line_search_impl(spec, tables, stages, x, step, bounds, trials, penalty, ne
 def _cost_stages(families: Sequence[ResidualFamily], reads: Sequence[tuple[int, ...]]) -> tuple[int, ...]:
     """Per family, its stage in a bounded cost evaluation (:func:`_cost_impl`).
 
-    0: outside the active set and reading no shared table (cheap: everything
-    but the robots' collision families); 1: ``ResidualFamily.screen_first``
-    (the robots against obstacles and the floor, which most of the steps the
-    line search rejects run into); 2: the rest.
+    The line search rejects most trials (docs/method.md, "Trials rejected
+    early"); each stage ends with a test of the bound, so the families that
+    reject many trials for little work go first:
+
+    0. the cheap inequality families (outside the active set, reading no
+       shared table: bounds, joint limits, the objects' collisions), whose
+       cubic penalties a crossed bound makes large;
+    1. the active-set families of ``ResidualFamily.screen`` 2 (the robots
+       against obstacles and the floor, which most rejected steps run into);
+    2. the other cheap families (objectives, equalities);
+    3. those of ``screen`` 1 (robot against robot);
+    4. the other active-set families.
     """
-    return tuple(
-        0 if not _active_capacity(f) and not read else 1 if f.screen_first else 2
-        for f, read in zip(families, reads, strict=True)
-    )
+
+    def stage(family: ResidualFamily, read: tuple[int, ...]) -> int:
+        if not _active_capacity(family) and not read:
+            return 0 if family.kind == "inequality" else 2
+        return {2: 1, 1: 3}.get(family.screen, 4)
+
+    return tuple(stage(f, read) for f, read in zip(families, reads, strict=True))
 
 
 def _family_cost(kind, weight, penalty, value):

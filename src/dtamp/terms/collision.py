@@ -700,7 +700,7 @@ class _Builder:
         segments: list[int] | None = None,
         switch_weights: int = 0,
         active_set: bool = True,
-        screen_first: bool = False,
+        screen: int = 0,
     ) -> list[ResidualFamily]:
         if not len(pairs):
             return []
@@ -737,7 +737,7 @@ class _Builder:
                 # resting object touches its surface: no active set for them.
                 active_fraction=ACTIVE_FRACTION if active_set else None,
                 near_model=True,
-                screen_first=screen_first,
+                screen=screen,
                 shared=tuple((self.robot_table(i), np.array(r)) for i, r in zip(robots, rows, strict=True))
                 if active_set
                 else (),
@@ -791,7 +791,7 @@ class _Builder:
             params={"mount": robot.mount.matrix(), **self._obstacle_params()},
             # Most trial steps the line search rejects run a robot into an
             # obstacle or the floor (docs/method.md, "Trials rejected early").
-            screen_first=True,
+            screen=2,
         )
 
     def _floor_primitives(self, i: int) -> tuple[Prim, ...]:
@@ -835,6 +835,9 @@ class _Builder:
             f"{r1.name}/{r2.name}",
             key=("robots", _model_key(r1.model), _model_key(r2.model), tuple(chosen)),
             params={"mount": r1.mount.matrix(), "mount_other": r2.mount.matrix()},
+            # Second among the robots' families: arms that meet at a handover
+            # reject many of the remaining trials (docs/method.md, "Trials rejected early").
+            screen=1,
         )
 
     def robot_object_families(self, i: int, j: int) -> list[ResidualFamily]:
