@@ -100,16 +100,23 @@ def measure(path: str, collisions: bool, overrides: list[str], repeat: int = REP
     if len(paths) > 1:
         raise SystemExit(f"{path}: the steady solves differ (iterations, status): {sorted(paths)}")
 
-    def mean_ms(fn, point) -> float:
-        start = time.perf_counter()
+    def mean_ms(fn, point, cost: bool) -> float:
+        # Each call evaluates anew: a repeated call at one point would
+        # return the last numbers again (Problem.discard_reuse). The
+        # linearization keeps the cost evaluation there, as in the solver.
+        problem.cost(point, penalty)
+        total = 0.0
         for _ in range(20):
+            problem.discard_reuse(cost=cost)
+            start = time.perf_counter()
             fn(point, penalty)
-        return (time.perf_counter() - start) / 20 * 1000
+            total += time.perf_counter() - start
+        return total / 20 * 1000
 
-    linearize_ms, cost_ms = mean_ms(problem.linearize, x), mean_ms(problem.cost, x)
+    linearize_ms, cost_ms = mean_ms(problem.linearize, x, False), mean_ms(problem.cost, x, True)
     # Collision Jacobians are taken only where a pair is violated (an active
     # set), so the linearization costs less near a solution than at the start.
-    linearize_solution_ms = mean_ms(problem.linearize, result.x)
+    linearize_solution_ms = mean_ms(problem.linearize, result.x, False)
     return {
         "scene": path,
         "collisions": collisions,

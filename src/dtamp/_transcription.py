@@ -598,6 +598,20 @@ class Problem:
             self._last_linearization = (x.copy(), key, self._last_cost.masks, (cost, grad, hess, raw))
         return cost, grad, hess, self._violations(raw)
 
+    def discard_reuse(self, *, cost: bool = True, linearization: bool = True) -> None:
+        """Forget the last cost evaluation and/or linearization, so that the next call evaluates anew.
+
+        :meth:`cost` and :meth:`linearize` return their last numbers again
+        for the same point and weights (bitwise what a new evaluation
+        gives); a benchmark timing repeated calls at one point discards them
+        first. Without the cost evaluation the linearization evaluates the
+        cost first.
+        """
+        if cost:
+            self._last_cost = None
+        if linearization:
+            self._last_linearization = None
+
     def _split_linearization(self, packed: jax.Array) -> tuple[float, np.ndarray, np.ndarray, np.ndarray]:
         """The linearization kernel's vector as cost, per-family violations, J^T r and J^T J data."""
         values = np.asarray(packed)
