@@ -470,7 +470,10 @@ def test_evaluations_are_reused_only_at_the_same_point_weights_and_near_distance
         return a[0] == b[0] and np.array_equal(a[1], b[1]) and np.array_equal(a[2], b[2]) and a[3] == b[3]
 
     first = problem.linearize(point, penalty)
-    assert same(problem.linearize(point, penalty), first)
+    assert problem.linearize(point, penalty)[1] is first[1]  # reused
+    problem.discard_reuse(cost=False)
+    fresh = problem.linearize(point, penalty)
+    assert fresh[1] is not first[1] and same(fresh, first)
     assert same(first, reference.linearize(point, penalty))
     other = problem.linearize(point, grown)
     assert same(other, reference.linearize(point, grown)) and not same(other, first)
