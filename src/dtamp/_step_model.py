@@ -20,13 +20,12 @@ With no such rows it is the Gauss-Newton step. The rows come from
 
 from __future__ import annotations
 
-import functools
 from collections.abc import Callable, Sequence
 
 import numpy as np
 import scipy.sparse as sp
 
-from dtamp._transcription import NearRows, Problem
+from dtamp._transcription import NearRows, Problem, lower_pairs
 
 _ARMIJO = 1e-4
 _MIN_FRACTION = 1e-4
@@ -34,12 +33,6 @@ _MIN_FRACTION = 1e-4
 _INNER_STEP_TOLERANCE = 1e-9
 # The inner loop also ends when the model can lose at most this part of what it lost.
 _INNER_DECREASE = 1e-3
-
-
-@functools.lru_cache(maxsize=64)
-def _lower_pairs(size: int) -> tuple[np.ndarray, np.ndarray]:
-    """The pairs (i, j), i >= j, of a block of ``size`` variables (``NearRows.lower_targets``' order)."""
-    return np.tril_indices(size)
 
 
 def _offsets(lengths: Sequence[np.ndarray]) -> np.ndarray:
@@ -75,7 +68,7 @@ class _Rows:
             jacobians.append(jacobian.reshape(-1))
             columns.append(part.indices[instance].reshape(-1))
             row_lengths.append(np.full(count, local, dtype=np.int32))
-            first, second = _lower_pairs(local)
+            first, second = lower_pairs(local)
             products.append((jacobian.take(first, axis=1) * jacobian.take(second, axis=1)).reshape(-1))
             targets.append(part.lower_targets[instance].reshape(-1))
             block_lengths.append(np.full(count, first.size, dtype=np.int32))

@@ -15,6 +15,7 @@ per instance and scattered into a sparsity pattern computed once.
 from __future__ import annotations
 
 import dataclasses
+import functools
 import hashlib
 import math
 import time
@@ -147,6 +148,12 @@ class ResidualFamily:
         return int(self.indices.shape[0])
 
 
+@functools.lru_cache(maxsize=64)
+def lower_pairs(size: int) -> tuple[np.ndarray, np.ndarray]:
+    """The local pairs (i, j), i >= j, of a block of ``size`` variables: the order of ``NearRows.lower_targets``."""
+    return np.tril_indices(size)
+
+
 @dataclasses.dataclass(frozen=True)
 class NearRows:
     """An inequality family's modelled rows (:meth:`Problem.linearize_with_near_rows`).
@@ -168,7 +175,7 @@ class NearRows:
     #: [n, L] the gathered variables.
     indices: np.ndarray
     #: [n, L (L + 1) / 2] where the block entries of the local pairs (i, j),
-    #: i >= j (``numpy.tril_indices(L)``), go in the lower triangle of the
+    #: i >= j (:func:`lower_pairs`), go in the lower triangle of the
     #: J^T J data: the position of (i, j) or of (j, i), whichever is stored.
     lower_targets: np.ndarray
     #: [n, m] the modelled rows: violated, or a collision row within ``near``.
@@ -581,7 +588,12 @@ class Problem:
         return _kernel_cache.digest(repr(parts))
 
     def linearize(self, x: np.ndarray, penalty: tuple[float, float]) -> tuple[float, np.ndarray, np.ndarray, dict]:
-        """Cost ||r||^2, gradient J^T r, lower triangle of J^T J (CSC pattern) and violations."""
+        """Cost ||r||^2, gradient J^T r, lower triangle of J^T J (CSC pattern) and violations.
+
+        Called again at the same point and weights (and the same cost
+        evaluation there), it returns the same results without evaluating
+        (:meth:`discard_reuse`).
+        """
         x = np.asarray(x, dtype=np.float64)
         if self._last_cost is None or not np.array_equal(self._last_cost.x, x):
             self.cost(x, penalty)
@@ -634,7 +646,9 @@ class Problem:
         far already sum to more, the later stages are skipped, and the result
         is that partial sum, a lower bound of the cost above ``bound``, with a
         NaN objective. It is the line-search kernel's evaluation of one trial
-        (:meth:`line_search`).
+        (:meth:`line_search`). Without a bound, at the point, weights and
+        ``near`` of the last complete evaluation (such as the line search's
+        accepted trial), it returns that evaluation's numbers (:meth:`discard_reuse`).
         """
         x = np.asarray(x, dtype=np.float64)
         last = self._last_cost
@@ -720,9 +734,8 @@ class Problem:
         the violations include theirs.
         """
         x = np.asarray(x, dtype=np.float64)
-        last = self._last_cost
-        if last is None or not np.array_equal(last.x, x) or last.near != near or last.penalty != tuple(penalty):
-            self.cost(x, penalty, near)
+        # Returns at once when the last evaluation is at this point, weights and near.
+        self.cost(x, penalty, near)
         assert self._last_cost is not None
         _, raw, grad, hess = self._split_linearization(
             self._linearize(x, np.asarray(penalty, dtype=np.float64), self._buffers, self._no_masks)
@@ -778,7 +791,7 @@ class Problem:
         if cached is None:
             targets = self._run_targets[k]
             local = self.families[k].indices.shape[1]
-            first, second = np.tril_indices(local)
+            first, second = lower_pairs(local)
             cached = np.minimum(targets[:, first * local + second], targets[:, second * local + first])
             self._lower_target_cache[k] = cached
         return cached
