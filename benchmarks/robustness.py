@@ -1,8 +1,12 @@
 """Robustness of the paper scenes to small changes.
 
-Run by hand: ``python benchmarks/robustness.py [chains] [va] [fig4] [--set KEY=VALUE ...]``
+Run by hand: ``python benchmarks/robustness.py [chains] [va] [fig4] [--set KEY=VALUE ...] [--check]``
 (chains and va by default; ``--set`` changes a scene field of every variant,
-e.g. ``--set solver.step_model=collision_cubic``).
+e.g. ``--set solver.step_model=collision_cubic``; ``--check`` also writes
+each converged chains or va variant to a temporary folder and runs
+``dtamp check`` on it, and a variant counts as solved only if that passes).
+Each line names the main-stage runs when the fallback step model ran
+(``solver.fallback_step_model``).
 
 * chains: chain_2..chain_5 with T in {7, 8, 10, 11} s and with start and
   goal moved 5 cm either way across the lane; a variant is solved when it
@@ -106,6 +110,20 @@ def _paper_plan(result, with_wall: bool) -> bool:
 
 #: Scene fields changed in every variant (``--set``).
 OVERRIDES: list[str] = []
+#: Whether converged variants must also pass ``dtamp check`` (``--check``).
+CHECK = False
+
+
+def _checked(result) -> str:
+    """``dtamp check`` of a converged result, written to a temporary folder: '' when it passes."""
+    import tempfile
+
+    from dtamp.check import check_result
+
+    with tempfile.TemporaryDirectory() as folder:
+        result.save(folder)
+        report = check_result(folder)
+        return "" if report.ok else f"{len(report.failures)} failures, first {report.failures[0].describe()}"
 
 
 def _sweep(names, variants, is_solved) -> tuple[int, int]:
@@ -116,15 +134,22 @@ def _sweep(names, variants, is_solved) -> tuple[int, int]:
         for label, scene in variants(base):
             result = dtamp.solve(scene)
             ok = result.converged and is_solved(name, result)
+            failed_check = _checked(result) if CHECK and ok else ""
+            ok = ok and not failed_check
             solved += ok
             total += 1
             plan = ", ".join(
                 f"handover {e.source}->{e.target}" if e.type == "handover" else f"{e.type} {e.robot}"
                 for e in result.events
             )
+            attempts = result.report.attempts
+            runs = ""
+            if len(attempts) > 1:
+                runs = " [" + " then ".join(f"{a.step_model} {a.status}" for a in attempts) + "]"
             print(
                 f"{name:7s} {label:15s} {'OK ' if ok else 'BAD'} {result.report.status:26s} "
-                f"it {result.report.iterations:4d} solve {result.report.solve_s:.2f} s  {plan}",
+                f"it {result.report.iterations:4d} solve {result.report.solve_s:.2f} s  {plan}{runs}"
+                + (f"  check FAILED: {failed_check}" if failed_check else ""),
                 flush=True,
             )
     return solved, total
@@ -177,6 +202,9 @@ def main(argv: list[str]) -> None:
     from _common import pop_overrides
 
     OVERRIDES.extend(pop_overrides(argv))
+    global CHECK
+    CHECK = "--check" in argv
+    argv = [a for a in argv if a != "--check"]
     for part in argv or ["chains", "va"]:
         if part not in parts:
             sys.exit(f"unknown part {part!r}: choose from {', '.join(parts)}")

@@ -58,9 +58,11 @@ def test_failure_hints_suggest_the_step_model_for_collisions():
     from dtamp._scene import SolverSettings
     from dtamp.cli import failure_hints
 
-    default = SolverSettings()
+    default = dataclasses.replace(SolverSettings(), fallback_step_model="none")
     stalled = failure_hints("violation_stalled", [("robot_collision", 0.02), ("position", 0.01)], default)
     assert len(stalled) == 2 and "solver.step_model: collision_cubic" in stalled[1]
+    # Not when the fallback already ran that step model (the default setting).
+    assert len(failure_hints("violation_stalled", [("robot_collision", 0.02)], SolverSettings())) == 1
     # Not when another family is the worst, when it is already on, or when the solve converged.
     assert len(failure_hints("violation_stalled", [("position", 0.02), ("robot_collision", 0.01)], default)) == 1
     on = dataclasses.replace(default, step_model="collision_cubic")
@@ -96,6 +98,8 @@ def test_stalled_solve_ends_before_the_penalty_limit(tmp_path):
     off = scene.replace(penalty=dataclasses.replace(scene.penalty, stall_growths=0))
     limit = dtamp.solve(off, problem=problem).report
     assert stalled.status == "violation_stalled" and not stalled.converged
+    # Without collisions the fallback step model has nothing to model: one run.
+    assert len(stalled.attempts) == 1
     assert limit.status == "constraints_not_satisfied" and limit.penalty[0] > stalled.penalty[0]
     assert stalled.iterations < limit.iterations
     # The stop gave up only what the remaining growths could not buy.
@@ -213,6 +217,8 @@ def test_two_processes_write_the_same_result(tmp_path):
         data = json.loads((out / "result.json").read_text())
         for key in ("compile_s", "solve_s"):
             data["solver"].pop(key)
+        for attempt in data["solver"]["attempts"]:
+            attempt.pop("solve_s")
         outputs.append(data)
     assert outputs[0] == outputs[1]
 

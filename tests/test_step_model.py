@@ -120,3 +120,39 @@ def test_wall_with_the_step_model_gives_the_paper_plan(tmp_path):
     result.save(tmp_path)
     report = check_result(tmp_path)
     assert report.ok, report.describe()
+
+
+def test_a_stalled_default_step_falls_back_to_the_step_model(tmp_path):
+    """wall.yaml with its initial damping 0.1% lower stalls with the default step; the fallback solves it.
+
+    One of the V-A variants of ``benchmarks/robustness.py``: the default
+    step ends with ``violation_stalled``, and the main stage run again from
+    the warm-up's iterate with ``collision_cubic`` gives the paper's plan.
+    """
+    overrides = [f"solver.initial_damping={3.0 * 0.999!r}"]
+    alone = dtamp.load_scene(SCENES / "paper" / "wall.yaml", overrides=[*overrides, "solver.fallback_step_model=none"])
+    problem = dtamp.build_problem(alone)
+    stalled = dtamp.solve(alone, problem=problem)
+    assert not stalled.converged and stalled.report.status in ("violation_stalled", "constraints_not_satisfied")
+    assert [a.step_model for a in stalled.report.attempts] == ["gauss_newton"]
+
+    scene = dtamp.load_scene(SCENES / "paper" / "wall.yaml", overrides=overrides)
+    notes: list[str] = []
+    result = dtamp.solve(scene, problem=problem, notify=notes.append)
+    report = result.report
+    assert result.converged, report.status
+    first, again = report.attempts
+    # The first run is the stalled solve's main stage, bit for bit.
+    assert (first.step_model, first.status) == ("gauss_newton", stalled.report.status)
+    assert first.iterations == stalled.report.iterations - stalled.report.warmup_iterations
+    assert (again.step_model, again.status, report.step_model) == ("collision_cubic", "converged", "collision_cubic")
+    assert len(notes) == 1 and "collision_cubic" in notes[0]
+    # Iterations and history cover the warm-up and both runs; the plan is the paper's.
+    assert report.iterations == report.warmup_iterations + first.iterations + again.iterations == len(report.history)
+    assert [h.iteration for h in report.history] == list(range(1, report.iterations + 1))
+    assert report.solve_s >= first.solve_s + again.solve_s
+    assert [e.robot for e in result.events if e.type == "pick"][0] == "ur5"
+    assert [(e.source, e.target) for e in result.handovers] == [("ur5", "kinova")]
+    written = result.to_dict()["solver"]
+    assert [a["status"] for a in written["attempts"]] == [first.status, "converged"]
+    assert written["step_model"] == "collision_cubic"

@@ -294,9 +294,12 @@ class Result:
         """Status line of the solve."""
         rep = self.report
         state = "converged" if rep.converged else f"NOT converged ({rep.status})"
+        runs = ""
+        if len(rep.attempts) > 1:
+            runs = " (main stage run with " + ", then ".join(f"{a.step_model}: {a.status}" for a in rep.attempts) + ")"
         return (
             f"{state}: {rep.iterations} iterations, largest violation {rep.largest_violation:.2e}, "
-            f"objective {rep.objective:.4g}, compile {rep.compile_s:.2f} s, solve {rep.solve_s:.2f} s"
+            f"objective {rep.objective:.4g}, compile {rep.compile_s:.2f} s, solve {rep.solve_s:.2f} s{runs}"
         )
 
     def to_dict(self, urdf_paths: dict[str, str] | None = None, violations: bool = True) -> dict[str, Any]:
@@ -427,6 +430,8 @@ class Result:
                 "tolerance": scene.solver.violation_tolerance,
                 "penalty": list(rep.penalty),
                 "backend": rep.backend,
+                "step_model": rep.step_model,
+                "attempts": [dataclasses.asdict(a) for a in rep.attempts],
                 "history": [dataclasses.asdict(h) for h in rep.history],
             },
             "violations": [] if rep.converged or not violations else self.problem.violation_details(self.x)[:50],

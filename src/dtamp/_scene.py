@@ -247,6 +247,11 @@ class SolverSettings:
     step_model: str = "gauss_newton"
     near_distance: float = 0.005
     model_newton_steps: int = 8
+    # When the gauss_newton main stage ends at a local minimum of the
+    # violation (violation_stalled, constraints_not_satisfied) on a scene
+    # with collisions, run the main stage again from the same start with
+    # this step model; "none": report the first outcome.
+    fallback_step_model: str = "collision_cubic"
 
 
 @dataclasses.dataclass(frozen=True, eq=False)
@@ -515,6 +520,8 @@ def _read_dataclass(reader: _Reader, node: Any, field: str, cls: type) -> Any:
         raise reader.fail(_join(field, "grasp_init"), "must be 'center' or 'alternate'")
     if cls is SolverSettings and result.step_model not in ("gauss_newton", "collision_cubic"):
         raise reader.fail(_join(field, "step_model"), "must be 'gauss_newton' or 'collision_cubic'")
+    if cls is SolverSettings and result.fallback_step_model not in ("collision_cubic", "none"):
+        raise reader.fail(_join(field, "fallback_step_model"), "must be 'collision_cubic' or 'none'")
     if cls is CollisionSettings and result.samples_per_segment < 2:
         raise reader.fail(_join(field, "samples_per_segment"), "must be >= 2 (both ends of every segment)")
     if cls is SolverSettings and result.initial_weight > 1.0:

@@ -226,6 +226,19 @@ class IterationRecord:
     penalty: float
 
 
+@dataclasses.dataclass(frozen=True)
+class Attempt:
+    """One run of the main stage: a solve makes a second one with
+    ``solver.fallback_step_model`` when the first ends at a local minimum of
+    the violation (see :func:`dtamp.solve`)."""
+
+    step_model: str
+    status: str
+    iterations: int
+    solve_s: float
+    largest_violation: float
+
+
 @dataclasses.dataclass
 class SolveReport:
     """What happened during a solve (serialised into result.json)."""
@@ -244,6 +257,10 @@ class SolveReport:
     history: list[IterationRecord]
     backend: str
     warmup_iterations: int = 0
+    #: The step model of the main stage whose iterate this is.
+    step_model: str = "gauss_newton"
+    #: Every run of the main stage, in order (one unless the fallback ran).
+    attempts: tuple[Attempt, ...] = ()
 
     @property
     def largest_violation(self) -> float:
@@ -437,5 +454,8 @@ def gauss_newton(
         penalty=(float(mu[0]), float(mu[1])),
         history=history,
         backend=chol.backend,
+        step_model=settings.step_model if frozen is None else "gauss_newton",
     )
+    if frozen is None:
+        report.attempts = (Attempt(report.step_model, status, iteration, solve_s, report.largest_violation),)
     return x, report

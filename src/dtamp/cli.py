@@ -50,7 +50,8 @@ def failure_hints(status: str, worst: list[tuple[str, float]], solver: SolverSet
         return []
     hints = [hint]
     collision_first = bool(worst) and "collision" in worst[0][0] and worst[0][1] > solver.violation_tolerance
-    if collision_first and solver.step_model == "gauss_newton":
+    # Not when the fallback already ran the collision_cubic step (dtamp.solve).
+    if collision_first and solver.step_model == "gauss_newton" and solver.fallback_step_model == "none":
         hints.append(
             "A collision family is the most violated: solver.step_model: collision_cubic gives the steps a "
             "model that sees the obstacles (slower per iteration; docs/method.md, Step model)."
@@ -175,7 +176,12 @@ def _run_solve(
                 progress = live.wrap(progress)
             print(f"variables: {state['problem'].size}; compiling (cached after the first run)", file=sys.stderr)
             state["result"] = solve(
-                scene, problem=state["problem"], initial=initial, progress=progress, should_stop=should_stop
+                scene,
+                problem=state["problem"],
+                initial=initial,
+                progress=progress,
+                should_stop=should_stop,
+                notify=lambda line: print(line, file=sys.stderr),
             )
         except BaseException as exc:  # noqa: BLE001 - re-raised in the main thread
             state["error"] = exc
