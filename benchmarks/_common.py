@@ -12,6 +12,25 @@ from pathlib import Path
 from dtamp._scene import Scene, SolverSettings
 
 
+def cpu_model() -> str:
+    """The processor's model name and vector extension, since timings differ by machine.
+
+    Sessions here have run on machines about twice as fast as each other
+    (the slower one a Zen 1 AMD EPYC with AVX2 only, 2026-12-22), so a
+    timing is only comparable with one taken on the same model.
+    """
+    import platform
+
+    try:
+        info = Path("/proc/cpuinfo").read_text()
+    except OSError:
+        return platform.processor() or platform.machine()
+    name = next((line.split(":", 1)[1].strip() for line in info.splitlines() if line.startswith("model name")), "")
+    flags = next((line.split(":", 1)[1].split() for line in info.splitlines() if line.startswith("flags")), [])
+    vector = "avx512f" if "avx512f" in flags else "avx2" if "avx2" in flags else "no avx2"
+    return f"{name or platform.machine()} ({os.cpu_count()} cpus, {vector})"
+
+
 def without_collisions(scene: Scene) -> Scene:
     """The scene with collision avoidance off, as the paper's Table I is measured.
 

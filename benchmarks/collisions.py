@@ -179,10 +179,13 @@ def main() -> None:
                 flush=True,
             )
     if not overrides:
+        from _common import cpu_model
+
         from dtamp._config import cpu_pool_threads
 
         out = {
             "machine": platform.platform(),
+            "cpu": cpu_model(),
             "python": sys.version.split()[0],
             "xla_cpu_threads": cpu_pool_threads(),
             "rows": rows,
