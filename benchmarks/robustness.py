@@ -142,10 +142,7 @@ def _sweep(names, variants, is_solved) -> tuple[int, int]:
                 f"handover {e.source}->{e.target}" if e.type == "handover" else f"{e.type} {e.robot}"
                 for e in result.events
             )
-            attempts = result.report.attempts
-            runs = ""
-            if len(attempts) > 1:
-                runs = " [" + " then ".join(f"{a.step_model} {a.status}" for a in attempts) + "]"
+            runs = f" [{result.report.runs()}]" if result.report.runs() else ""
             print(
                 f"{name:7s} {label:15s} {'OK ' if ok else 'BAD'} {result.report.status:26s} "
                 f"it {result.report.iterations:4d} solve {result.report.solve_s:.2f} s  {plan}{runs}"

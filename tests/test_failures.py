@@ -63,6 +63,8 @@ def test_failure_hints_suggest_the_step_model_for_collisions():
     assert len(stalled) == 2 and "solver.step_model: collision_cubic" in stalled[1]
     # Not when the fallback already ran that step model (the default setting).
     assert len(failure_hints("violation_stalled", [("robot_collision", 0.02)], SolverSettings())) == 1
+    # But after a status that does not fall back (max_iterations), the hint stays.
+    assert len(failure_hints("max_iterations", [("robot_collision", 0.02)], SolverSettings())) == 2
     # Not when another family is the worst, when it is already on, or when the solve converged.
     assert len(failure_hints("violation_stalled", [("position", 0.02), ("robot_collision", 0.01)], default)) == 1
     on = dataclasses.replace(default, step_model="collision_cubic")

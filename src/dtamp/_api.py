@@ -69,9 +69,8 @@ def solve(
         if warmup.status in ("interrupted", "time_limit"):
             interrupted = dataclasses.replace(warmup, converged=False, warmup_iterations=warmup.iterations)
             return Result(scene, problem, x0, interrupted)
-    start = x0
     x, report = gauss_newton(
-        problem, start, settings, scene.penalty, progress=_numbered(progress, warmup), should_stop=should_stop
+        problem, x0, settings, scene.penalty, progress=_numbered(progress, warmup), should_stop=should_stop
     )
     if _falls_back(scene, report):
         first = report
@@ -84,7 +83,7 @@ def solve(
         fallback = dataclasses.replace(settings, step_model=settings.fallback_step_model)
         x_again, again = gauss_newton(
             problem,
-            start,
+            x0,
             fallback,
             scene.penalty,
             progress=_numbered(progress, warmup, first.iterations),

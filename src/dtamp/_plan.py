@@ -294,9 +294,7 @@ class Result:
         """Status line of the solve."""
         rep = self.report
         state = "converged" if rep.converged else f"NOT converged ({rep.status})"
-        runs = ""
-        if len(rep.attempts) > 1:
-            runs = " (main stage run with " + ", then ".join(f"{a.step_model}: {a.status}" for a in rep.attempts) + ")"
+        runs = f" (main stage run with {rep.runs()})" if rep.runs() else ""
         return (
             f"{state}: {rep.iterations} iterations, largest violation {rep.largest_violation:.2e}, "
             f"objective {rep.objective:.4g}, compile {rep.compile_s:.2f} s, solve {rep.solve_s:.2f} s{runs}"

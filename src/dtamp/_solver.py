@@ -267,6 +267,13 @@ class SolveReport:
         """The largest violation over all constraint families."""
         return max(self.max_violation.values(), default=0.0)
 
+    def runs(self) -> str:
+        """The main-stage runs, e.g. ``gauss_newton: violation_stalled, then collision_cubic: converged``;
+        empty when there was only one."""
+        if len(self.attempts) < 2:
+            return ""
+        return ", then ".join(f"{a.step_model}: {a.status}" for a in self.attempts)
+
 
 ProgressFn = Callable[[IterationRecord], None]
 StopFn = Callable[[], str | None]

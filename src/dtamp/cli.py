@@ -50,8 +50,11 @@ def failure_hints(status: str, worst: list[tuple[str, float]], solver: SolverSet
         return []
     hints = [hint]
     collision_first = bool(worst) and "collision" in worst[0][0] and worst[0][1] > solver.violation_tolerance
-    # Not when the fallback already ran the collision_cubic step (dtamp.solve).
-    if collision_first and solver.step_model == "gauss_newton" and solver.fallback_step_model == "none":
+    # Not when the collision_cubic step already ran, as the fallback after these statuses (dtamp.solve).
+    from dtamp._api import FALLBACK_STATUSES
+
+    fell_back = solver.fallback_step_model != "none" and status in FALLBACK_STATUSES
+    if collision_first and solver.step_model == "gauss_newton" and not fell_back:
         hints.append(
             "A collision family is the most violated: solver.step_model: collision_cubic gives the steps a "
             "model that sees the obstacles (slower per iteration; docs/method.md, Step model)."
