@@ -156,3 +156,7 @@ def test_a_stalled_default_step_falls_back_to_the_step_model(tmp_path):
     written = result.to_dict()["solver"]
     assert [a["status"] for a in written["attempts"]] == [first.status, "converged"]
     assert written["step_model"] == "collision_cubic"
+    # The fallback's plan holds up from the written result alone.
+    result.save(tmp_path)
+    checked = check_result(tmp_path)
+    assert checked.ok, checked.describe()
