@@ -27,8 +27,9 @@ the problem with collisions on and off, compile, then time
   ``Problem.line_search``).
 
 Run by hand, not in CI: ``python benchmarks/collisions.py [SCENE ...] [--repeat N] [--set KEY=VALUE ...]``.
-Writes ``benchmarks/collisions.json`` (only without ``--set``, which changes
-a scene field of every solve, e.g. ``--set solver.step_model=collision_cubic``).
+Writes ``benchmarks/collisions.json`` only for the default scenes and
+without ``--set`` (which changes a scene field of every solve, e.g.
+``--set solver.step_model=collision_cubic``); other runs print only.
 """
 
 from __future__ import annotations
@@ -178,7 +179,9 @@ def main() -> None:
                 f"{row['solve_line_searches']} line searches {row['solve_line_search_ms']:.2f} ms",
                 flush=True,
             )
-    if not overrides:
+    # The committed baseline holds every default scene measured in one run on
+    # one machine: a run on some scenes, or with changed fields, prints only.
+    if not overrides and list(scenes) == list(DEFAULT):
         from _common import cpu_model
 
         from dtamp._config import cpu_pool_threads
