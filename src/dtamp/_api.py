@@ -89,7 +89,7 @@ def solve(
             progress=_numbered(progress, warmup, first.iterations),
             should_stop=should_stop,
         )
-        x, report = _after_fallback(first, (x, report), (x_again, again))
+        x, report = _after_fallback((x, first), (x_again, again))
     if warmup is not None:
         report = _merge(warmup, report)
     return Result(scene, problem, x, report)
@@ -116,7 +116,7 @@ def _falls_back(scene: Scene, report: SolveReport) -> bool:
 
 
 def _after_fallback(
-    first: SolveReport, before: tuple[np.ndarray, SolveReport], after: tuple[np.ndarray, SolveReport]
+    before: tuple[np.ndarray, SolveReport], after: tuple[np.ndarray, SolveReport]
 ) -> tuple[np.ndarray, SolveReport]:
     """One report for both main-stage runs: the fallback's iterate unless the first one was closer to feasible.
 
@@ -124,23 +124,14 @@ def _after_fallback(
     limit), or ended with a smaller largest violation. Iterations, history,
     compile and solve times cover both runs; the rest is the kept run's.
     """
-    again = after[1]
+    first, again = before[1], after[1]
     keep_again = (
         again.converged
         or again.status in ("interrupted", "time_limit")
         or again.largest_violation < first.largest_violation
     )
     x, kept = after if keep_again else before
-    history = first.history + [dataclasses.replace(h, iteration=h.iteration + first.iterations) for h in again.history]
-    merged = dataclasses.replace(
-        kept,
-        iterations=first.iterations + again.iterations,
-        compile_s=first.compile_s + again.compile_s,
-        solve_s=first.solve_s + again.solve_s,
-        history=history,
-        attempts=first.attempts + again.attempts,
-    )
-    return x, merged
+    return x, _joined(first, again, kept)
 
 
 def _numbered(progress: ProgressFn | None, warmup: SolveReport | None, earlier: int = 0) -> ProgressFn | None:
@@ -157,13 +148,20 @@ def _numbered(progress: ProgressFn | None, warmup: SolveReport | None, earlier: 
 
 def _merge(warmup: SolveReport, main: SolveReport) -> SolveReport:
     """One report for both stages (iterations numbered on)."""
-    offset = warmup.iterations
-    history = warmup.history + [dataclasses.replace(h, iteration=h.iteration + offset) for h in main.history]
+    return dataclasses.replace(_joined(warmup, main), warmup_iterations=warmup.iterations)
+
+
+def _joined(earlier: SolveReport, later: SolveReport, kept: SolveReport | None = None) -> SolveReport:
+    """``kept``'s report (``later``'s by default) with the iterations, history,
+    compile and solve times and attempts of both runs, ``later``'s iterations
+    numbered on from ``earlier``'s."""
+    offset = earlier.iterations
+    history = earlier.history + [dataclasses.replace(h, iteration=h.iteration + offset) for h in later.history]
     return dataclasses.replace(
-        main,
-        iterations=warmup.iterations + main.iterations,
-        warmup_iterations=warmup.iterations,
-        compile_s=warmup.compile_s + main.compile_s,
-        solve_s=warmup.solve_s + main.solve_s,
+        later if kept is None else kept,
+        iterations=earlier.iterations + later.iterations,
+        compile_s=earlier.compile_s + later.compile_s,
+        solve_s=earlier.solve_s + later.solve_s,
         history=history,
+        attempts=earlier.attempts + later.attempts,
     )
