@@ -145,6 +145,7 @@ def test_a_stalled_default_step_falls_back_to_the_step_model(tmp_path):
     # The first run is the stalled solve's main stage, bit for bit.
     assert (first.step_model, first.status) == ("gauss_newton", stalled.report.status)
     assert first.iterations == stalled.report.iterations - stalled.report.warmup_iterations
+    assert report.history[: stalled.report.iterations] == stalled.report.history
     assert (again.step_model, again.status, report.step_model) == ("collision_cubic", "converged", "collision_cubic")
     assert len(notes) == 1 and "collision_cubic" in notes[0]
     # Iterations and history cover the warm-up and both runs; the plan is the paper's.
