@@ -35,6 +35,7 @@ def test_demo_command_hands_over(tmp_path):
     assert proc.returncode == 0, proc.stderr
     assert "handover" in proc.stdout and "left -> right" in proc.stdout
     assert "iter" in proc.stderr and "variables: 436" in proc.stderr
+    assert "WARNING" not in proc.stderr  # its samples pass the quick check after the solve
     data = json.loads((out / "result.json").read_text())
     assert data["converged"] and [e["type"] for e in data["events"]] == ["pick", "handover", "place"]
     assert main(["check", str(out)]) == 0

@@ -7,7 +7,8 @@ import pytest
 import yourdfpy
 from scipy.spatial.transform import Rotation
 
-from dtamp.check import check_result
+from dtamp.check import check_document, check_result
+from dtamp.cli import sample_check_warnings
 
 
 def _matrix(pose7):
@@ -115,6 +116,36 @@ def test_checker_detects_a_broken_plan(solved, tmp_path):
     data["robots"][0]["q"][mid][2] = 4.0
     (broken / "result.json").write_text(json.dumps(data))
     assert "limits" in {f.check for f in check_result(broken).failures}
+
+
+def test_quick_check_after_a_solve_finds_what_the_file_check_finds(solved, tmp_path):
+    """The check of a document without URDFs (run by `dtamp solve` on every converged plan)
+    reports the file check's failures but fk, and the solve's warning names them."""
+    _, folder = solved("chain_2")
+    data = json.loads((folder / "result.json").read_text())
+    assert check_document(data, collisions=False, kinematics=False).ok
+    assert sample_check_warnings(data, folder) == []
+    with pytest.raises(ValueError, match="URDFs"):
+        check_document(data)
+    mid = len(data["t"]) // 2
+    data["objects"][0]["pose"][mid][2] += 0.05
+    broken = tmp_path / "broken"
+    broken.mkdir()
+    (broken / "robots").symlink_to(folder / "robots")
+    (broken / "result.json").write_text(json.dumps(data))
+    full = check_result(broken, collisions=False).failures
+    quick = check_document(data, collisions=False, kinematics=False).failures
+    assert quick and {f.check for f in quick} <= {"attached", "resting"}
+    assert [(f.check, f.subject, f.t) for f in quick] == [(f.check, f.subject, f.t) for f in full]
+    # The written ee_pose is the URDF's forward kinematics to 1e-6 (the fk check).
+    np.testing.assert_allclose([f.amount for f in quick], [f.amount for f in full], atol=1e-5)
+    warning = sample_check_warnings(data, broken)
+    assert warning[0].startswith("WARNING") and str(broken) in warning[-1]
+    assert [line.split()[0] for line in warning[1:-1]] == list(dict.fromkeys(f.check for f in quick))
+    # A joint outside its limits (ee_pose left as written: the quick check trusts it).
+    data["robots"][0]["q"][mid][2] = 4.0
+    assert "limits" in {f.check for f in check_document(data, collisions=False, kinematics=False).failures}
+    assert any(line.split()[0] == "limits" for line in sample_check_warnings(data, None)[1:-1])
 
 
 def test_same_scene_same_solution():

@@ -19,6 +19,9 @@ SciPy. A plan passes when
   the collision meshes of the written URDFs (as convex hulls, with
   python-fcl) at ``q``, the objects' boxes, the obstacles and the floor
   (see :func:`check_collisions` for the pairs).
+
+:func:`check_document` without ``fk`` and ``collision`` is the quick check
+``dtamp solve`` runs on every converged plan.
 """
 
 from __future__ import annotations
@@ -31,7 +34,7 @@ from typing import Any
 import numpy as np
 from scipy.spatial.transform import Rotation
 
-__all__ = ["CheckFailure", "CheckReport", "check_result"]
+__all__ = ["CheckFailure", "CheckReport", "check_document", "check_result"]
 
 FK_TOLERANCE = 1e-6
 LIMIT_TOLERANCE = 1e-3
@@ -106,26 +109,55 @@ def _surface_height(surfaces: list[dict[str, Any]], xy: np.ndarray) -> float:
     return float(best)
 
 
-def check_result(directory: str | Path, collisions: bool = True) -> CheckReport:
+def check_result(directory: str | Path, collisions: bool = True, kinematics: bool = True) -> CheckReport:
     """Check the physics of ``directory/result.json``.
 
     Args:
         directory: The folder of a result.
         collisions: Also check collisions between the collision meshes
             (:func:`check_collisions`).
+        kinematics: Compute the end effectors' poses by forward kinematics
+            of the written URDFs and check ``ee_pose`` against them (``fk``).
+            False takes ``ee_pose`` as written and skips ``fk``.
 
     Raises:
         FileNotFoundError: No result.json in the folder.
         ValueError: The file is not a dtamp result.
     """
-    import yourdfpy
-
     directory = Path(directory)
     data = json.loads((directory / "result.json").read_text())
     if data.get("schema") != "dtamp.result/1":
         raise ValueError(f"{directory / 'result.json'}: not a dtamp.result/1 file")
+    return check_document(data, directory, collisions=collisions, kinematics=kinematics)
+
+
+def check_document(
+    data: dict[str, Any], directory: str | Path | None = None, collisions: bool = True, kinematics: bool = True
+) -> CheckReport:
+    """:func:`check_result` of a result.json document already read (or not yet written).
+
+    With ``collisions`` and ``kinematics`` both False it needs no file: it
+    checks limits, attachment, resting, start and goal (and drawers) of the
+    written samples against the written ``ee_pose``, in a fraction of a
+    second. ``dtamp solve`` runs it on every converged plan, since the
+    solver's constraints hold at its evaluation points only.
+
+    Args:
+        data: The document (``Result.to_dict()`` or a parsed result.json).
+        directory: The folder of its URDFs; needed for ``collisions`` and
+            ``kinematics``.
+        collisions: As in :func:`check_result`.
+        kinematics: As in :func:`check_result`.
+
+    Raises:
+        ValueError: ``collisions`` or ``kinematics`` without ``directory``.
+    """
+    if directory is None and (collisions or kinematics):
+        raise ValueError("check_document: the collision and kinematics checks read the URDFs; pass their folder")
+    directory = Path(directory) if directory is not None else Path()
     times = np.asarray(data["t"])
-    checks = ("fk", "limits", "attached", "resting", "start_goal") + (("actuated",) if data.get("drawers") else ())
+    checks = (("fk",) if kinematics else ()) + ("limits", "attached", "resting", "start_goal")
+    checks += ("actuated",) if data.get("drawers") else ()
     worst: dict[str, float] = {k: 0.0 for k in checks}
     failures: list[CheckFailure] = []
 
@@ -136,26 +168,12 @@ def check_result(directory: str | Path, collisions: bool = True) -> CheckReport:
 
     ee_world: dict[str, np.ndarray] = {}
     for robot in data["robots"]:
-        urdf = yourdfpy.URDF.load(
-            str(directory / robot["urdf"]),
-            load_meshes=False,
-            build_collision_scene_graph=False,
-            load_collision_meshes=False,
-        )
-        names = robot["joint_names"]
         q = np.asarray(robot["q"])
-        ee = np.asarray(robot["ee_pose"])
-        mats = np.empty((len(times), 4, 4))
-        for k, t in enumerate(times):
-            urdf.update_cfg(dict(zip(names, q[k], strict=True)))
-            fk = urdf.get_transform(robot["ee_link"], "world")
-            reported = _pose_matrix(ee[k])
-            error = max(
-                float(np.max(np.abs(fk[:3, 3] - reported[:3, 3]))), float(np.max(np.abs(fk[:3, :3] - reported[:3, :3])))
-            )
-            record("fk", robot["name"], t, error, FK_TOLERANCE)
-            mats[k] = fk
-        ee_world[robot["name"]] = mats
+        reported = np.array([_pose_matrix(pose) for pose in np.asarray(robot["ee_pose"])])
+        if kinematics:
+            ee_world[robot["name"]] = _forward_kinematics(directory, robot, times, reported, record)
+        else:
+            ee_world[robot["name"]] = reported
         lower = np.array([-np.inf if v is None else v for v in robot["limits"]["lower"]])
         upper = np.array([np.inf if v is None else v for v in robot["limits"]["upper"]])
         excess = np.maximum(np.maximum(lower - q, q - upper), 0.0).max(axis=1)
@@ -228,6 +246,30 @@ def check_result(directory: str | Path, collisions: bool = True) -> CheckReport:
 
 #: A drawer is moving when its travel changes faster than this (m/s).
 DRAWER_SPEED = 1e-3
+
+
+def _forward_kinematics(directory: Path, robot: dict, times: np.ndarray, reported: np.ndarray, record) -> np.ndarray:
+    """The end effector's world pose at every sample by yourdfpy, each ``fk``-checked against ``reported``."""
+    import yourdfpy
+
+    urdf = yourdfpy.URDF.load(
+        str(directory / robot["urdf"]),
+        load_meshes=False,
+        build_collision_scene_graph=False,
+        load_collision_meshes=False,
+    )
+    names, q = robot["joint_names"], np.asarray(robot["q"])
+    mats = np.empty((len(times), 4, 4))
+    for k, t in enumerate(times):
+        urdf.update_cfg(dict(zip(names, q[k], strict=True)))
+        fk = urdf.get_transform(robot["ee_link"], "world")
+        error = max(
+            float(np.max(np.abs(fk[:3, 3] - reported[k, :3, 3]))),
+            float(np.max(np.abs(fk[:3, :3] - reported[k, :3, :3]))),
+        )
+        record("fk", robot["name"], t, error, FK_TOLERANCE)
+        mats[k] = fk
+    return mats
 
 
 def _check_drawer(data: dict, drawer: dict, ee_world: dict, times: np.ndarray, record) -> None:

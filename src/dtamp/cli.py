@@ -2,7 +2,9 @@
 
 Exit codes: 0 a valid plan (or a passed check), 1 the solve did not converge
 (or the check failed), 2 bad input (the message names file, field, reason),
-130 interrupted.
+130 interrupted. A converged plan whose samples between the solver's
+evaluation points fail the quick check still exits 0, with a warning on
+stderr (:func:`sample_check_warnings`).
 """
 
 from __future__ import annotations
@@ -225,9 +227,16 @@ def _run_solve(
         for hint in failure_hints(result.report.status, worst, result.scene.solver):
             print(hint, file=sys.stderr)
     target = target_for(result.report.status)
+    path = None
     if target is not None:
         path = result.save(target)
         print(f"wrote {path}", file=sys.stderr)
+    if result.converged:
+        import json
+
+        document = json.loads(path.read_text()) if path is not None else result.to_dict(violations=False)
+        for line in sample_check_warnings(document, target):
+            print(line, file=sys.stderr)
     code = EXIT_OK if result.converged else EXIT_INFEASIBLE
     if result.report.status == "interrupted":
         code = EXIT_INTERRUPTED
@@ -396,6 +405,38 @@ def _interrupted_before_iterating(scene, problem, target: Path | None) -> int:
     sys.stdout.flush()
     # The compiling thread cannot be stopped; leave without waiting for it.
     os._exit(EXIT_INTERRUPTED)
+
+
+def sample_check_warnings(document: dict, folder: Path | None) -> list[str]:
+    """Warnings for a converged plan whose written samples fail the quick check.
+
+    The solver's constraints hold at their evaluation points (three per
+    segment for the grasp, eleven for collisions); between them a long,
+    fast carry can drift from the gripper. This runs
+    :func:`dtamp.check.check_document` without URDF kinematics and meshes
+    (a fraction of a second) on the written samples and names the worst
+    sample of each failing check. The plan is still reported (exit 0): the
+    solve met its tolerances, and ``dtamp check`` is the complete verdict.
+    """
+    from dtamp.check import check_document
+
+    report = check_document(document, collisions=False, kinematics=False)
+    if report.ok:
+        return []
+    lines = [
+        "WARNING: the written plan fails the check of its samples "
+        "(the solver's constraints hold at its evaluation points, not always between them):"
+    ]
+    for check in dict.fromkeys(f.check for f in report.failures):
+        failing = [f for f in report.failures if f.check == check]
+        worst = max(failing, key=lambda failure: failure.amount / failure.tolerance)
+        lines.append(f"  {worst.describe()}  (worst of {len(failing)} samples)")
+    where = str(folder) if folder is not None else "DIR (solve with --out DIR)"
+    lines.append(
+        "Shorter segments (more nodes) keep the plan closer to its constraints between the points; "
+        f"`dtamp check {where}` runs the complete check (URDF kinematics, mesh collisions)."
+    )
+    return lines
 
 
 def cmd_solve(args: argparse.Namespace) -> int:
