@@ -362,7 +362,8 @@ class _Reader:
             raise self.fail(field, "give either 'rpy' or 'quaternion', not both")
         if "quaternion" in node:
             quat = self.vector(node["quaternion"], _join(field, "quaternion"), 4)
-            norm = float(np.linalg.norm(quat))
+            with np.errstate(over="ignore"):  # a huge entry: the norm is inf, and the message says so
+                norm = float(np.linalg.norm(quat))
             if abs(norm - 1.0) > 1e-3:
                 raise self.fail(
                     _join(field, "quaternion"), f"must be a unit quaternion [w, x, y, z], its norm is {norm:.6g}"
@@ -819,13 +820,12 @@ def _check_reachability(reader: _Reader, scene: Scene) -> None:
         slack = 0.5 * float(np.max(obj.size))  # the grasp may slide along the long axis
         for which in ("start", "goal"):
             position = getattr(obj, which).position
-            distances = [
-                float(np.linalg.norm(position - robot.mount.position)) - robot.model.reach() for robot in scene.robots
-            ]
+            with np.errstate(over="ignore"):  # a huge position is inf metres away, and rejected as such
+                gaps = [float(np.linalg.norm(position - robot.mount.position)) for robot in scene.robots]
+            distances = [gap - robot.model.reach() for gap, robot in zip(gaps, scene.robots, strict=True)]
             nearest = int(np.argmin(distances))
             if distances[nearest] > slack:
-                robot = scene.robots[nearest]
-                gap = float(np.linalg.norm(position - robot.mount.position))
+                robot, gap = scene.robots[nearest], gaps[nearest]
                 raise reader.fail(
                     f"objects[{k}].{which}.position",
                     f"no robot can reach object '{obj.name}' there: the nearest robot, '{robot.name}', is "
