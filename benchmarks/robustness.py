@@ -123,11 +123,8 @@ def _checked(result) -> str:
     with tempfile.TemporaryDirectory() as folder:
         result.save(folder)
         report = check_result(folder)
-        if report.ok:
-            return ""
-        # The worst relative to its tolerance: the first failure in time can be a mild one.
-        worst = max(report.failures, key=lambda failure: failure.amount / failure.tolerance)
-        return f"{len(report.failures)} failures, worst {worst.describe()}"
+        worst = report.worst_failure()
+        return "" if worst is None else f"{len(report.failures)} failures, worst {worst.describe()}"
 
 
 def _sweep(names, variants, is_solved) -> tuple[int, int]:

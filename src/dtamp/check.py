@@ -69,6 +69,15 @@ class CheckReport:
         """Whether every check passed."""
         return not self.failures
 
+    def worst_failure(self, check: str | None = None) -> CheckFailure | None:
+        """The failure (of ``check``, or of any) furthest over its tolerance, relative to it; None if none.
+
+        The first failure in time can be a mild one: a drift between
+        evaluation points grows towards the middle of a segment.
+        """
+        failing = [f for f in self.failures if check is None or f.check == check]
+        return max(failing, key=lambda failure: failure.amount / failure.tolerance, default=None)
+
     def describe(self) -> str:
         """A human-readable report."""
         lines = [f"{name:<10} worst {value:.3g}" for name, value in self.worst.items()]

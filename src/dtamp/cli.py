@@ -418,6 +418,8 @@ def sample_check_warnings(document: dict, folder: Path | None) -> list[str]:
     sample of each failing check. The plan is still reported (exit 0): the
     solve met its tolerances, and ``dtamp check`` is the complete verdict.
     """
+    from collections import Counter
+
     from dtamp.check import check_document
 
     report = check_document(document, collisions=False, kinematics=False)
@@ -427,10 +429,10 @@ def sample_check_warnings(document: dict, folder: Path | None) -> list[str]:
         "WARNING: the written plan fails the check of its samples "
         "(the solver's constraints hold at its evaluation points, not always between them):"
     ]
-    for check in dict.fromkeys(f.check for f in report.failures):
-        failing = [f for f in report.failures if f.check == check]
-        worst = max(failing, key=lambda failure: failure.amount / failure.tolerance)
-        lines.append(f"  {worst.describe()}  (worst of {len(failing)} samples)")
+    for check, count in Counter(f.check for f in report.failures).items():  # in the report's order
+        worst = report.worst_failure(check)
+        assert worst is not None  # the check has failures
+        lines.append(f"  {worst.describe()}  (worst of {count} samples)")
     where = str(folder) if folder is not None else "DIR (solve with --out DIR)"
     lines.append(
         "Shorter segments (more nodes) keep the plan closer to its constraints between the points; "
