@@ -223,6 +223,11 @@ class SolverSettings:
     # object's weights sum to at most one and no robot is over capacity.
     initial_weight: float = -1.0
     object_init: str = "linear"  # or "windows" (Fig. 6), "hold_then_goal" (V-A)
+    # With collisions on, a linear or windowed object path that runs through
+    # an obstacle is raised by A sin(pi u) until it clears it by
+    # lift_clearance (m) (dtamp._lift; docs/method.md, Initialization).
+    lift_over_obstacles: bool = True
+    lift_clearance: float = 0.05
     # "uniform": every w_ij starts at initial_weight (the paper's 0.5);
     # "reach": in each segment an object moves in the initial guess, the
     # robots that can reach it there share it, the others start at 0.

@@ -28,6 +28,7 @@ import numpy as np
 
 from dtamp import _kernel_cache
 from dtamp._geometry import RESTING_ORIENTATIONS, resting_index, surface_height_params
+from dtamp._lift import lift_amplitude
 from dtamp._packed import PackedTree
 from dtamp._robot import RobotModel
 from dtamp._rotations import matrix_to_rotvec_np
@@ -1339,6 +1340,15 @@ def initial_guess(problem: Problem) -> np.ndarray:
             rates = np.zeros((nodes, 6))
             rates[first + 1 : last] = (goal - start) / _window_duration(scene, first, last)
             holder = next((dd for dd in scene.drawers if j in dd.contents), None)
+            # Over the obstacles the straight path runs through (not for an
+            # object in a drawer: it leaves the drawer with it).
+            lift = 0.0 if holder is not None else lift_amplitude(scene, j, start, goal)
+            if lift > 0.0:
+                phase = np.pi * alpha[:, 0]
+                poses[:, 2] += lift * np.sin(phase)
+                rates[first + 1 : last, 2] += (
+                    lift * np.pi / _window_duration(scene, first, last) * np.cos(phase[first + 1 : last])
+                )
             if holder is not None and f"drawer:{scene.drawers.index(holder)}" in windows:
                 # Until its own window, an object in a drawer rides along as the drawer opens.
                 axis = holder.pose.rotation[:, 0]
