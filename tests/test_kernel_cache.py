@@ -86,3 +86,40 @@ def test_objective_weights_are_arguments_not_baked_constants(tmp_path, monkeypat
     values = [np.asarray(jax.jit(jax.vmap(f.residual))(x[f.indices], f.params)) for f in only]
     part = sum(float(f.weight) * float(np.sum(v**2)) for f, v in zip(only, values, strict=True))
     np.testing.assert_allclose(objective_heavy - objective_base, 2.0 * part, rtol=1e-9)
+
+
+def test_a_resized_obstacle_gets_its_own_kernels(tmp_path, monkeypatch):
+    """Obstacle sizes are baked into the collision kernels: a cached kernel of another size must not load.
+
+    Before the pair constants were part of the family key, the scene with a
+    taller box loaded the shipped scene's kernels and measured the block
+    against the 0.25 m box: a block inside the 0.35 m box counted as clear.
+    """
+    import dataclasses
+
+    from dtamp._scene import Pose
+
+    monkeypatch.setenv("DTAMP_CACHE_DIR", str(tmp_path / "jax"))
+    shipped = dtamp.load_scene(SCENES / "obstacle.yaml", overrides=["solver.lift_over_obstacles=false"])
+    box = shipped.obstacles[0]
+    taller = shipped.replace(
+        obstacles=(
+            dataclasses.replace(
+                box, size=box.size + [0.0, 0.0, 0.1], pose=Pose(box.pose.position + [0.0, 0.0, 0.05], box.pose.rotation)
+            ),
+        )
+    )
+    first, second = dtamp.build_problem(shipped), dtamp.build_problem(taller)
+    assert second._kernel_key() != first._kernel_key()
+    first.compile()
+    second.compile()
+    # The block carried 0.27 m above the floor (its centre at 0.3 m): clear of the 0.25 m box, 8 cm inside the other.
+    x = transcription.initial_guess(first)
+    x[first.layout.pose[0][:, 2]] = 0.3
+    name = "object_environment_collision"
+    for problem, expected in ((first, 0.0), (second, 0.08)):
+        from_kernel = problem.linearize(x, (1e3, 1e6))[3][name]
+        direct = max((d["amount"] for d in problem.violation_details(x) if d["family"] == name), default=0.0)
+        np.testing.assert_allclose(from_kernel, direct, atol=1e-9)
+        # Within the smoothing of the box-box distance (0.3 mm here).
+        np.testing.assert_allclose(from_kernel, expected, atol=1e-3)

@@ -56,6 +56,7 @@ from __future__ import annotations
 
 import dataclasses
 import functools
+import hashlib
 from collections.abc import Callable
 from typing import Any
 
@@ -242,6 +243,18 @@ class _Pairs:
     gathers: dict[str, np.ndarray]  # kernel -> [P, k] indices into G
     constants: dict[str, np.ndarray]  # kernel -> [P, c]
     switched: np.ndarray  # per row: multiplied by the hand switch
+
+    def digest(self) -> str:
+        """Hash of everything the family's kernels bake in: gathers, constants (radii, box
+        half extents) and switched rows. Part of the family's key, so that a compiled
+        kernel is never reused for primitives of other sizes (an obstacle resized in a scene)."""
+        digest = hashlib.sha256()
+        for kernel in self.gathers:
+            digest.update(kernel.encode())
+            digest.update(np.ascontiguousarray(self.gathers[kernel]).tobytes())
+            digest.update(np.ascontiguousarray(self.constants[kernel], dtype=np.float64).tobytes())
+        digest.update(self.switched.tobytes())
+        return digest.hexdigest()[:16]
 
 
 class _PairsBuilder:
@@ -728,7 +741,9 @@ class _Builder:
                 params=all_params,
                 subjects=(subject,) * count,
                 times=np.array(times),
-                key=repr((key, margin, len(self.scene.obstacles), self.floor, tuple(self.samples))),
+                key=repr(
+                    (key, margin, len(self.scene.obstacles), self.floor, tuple(self.samples), spec.pairs.digest())
+                ),
                 linearize=spec.linearize,
                 # The broad phase and the batched kernels (a resting object
                 # touches its surface: nothing to cull, and its rows are few).
