@@ -1,6 +1,7 @@
 # One UR5 moves a block past a box standing between the start and the goal:
 # the straight path goes through the box, so the plan must lift the block over
-# it. With collisions switched off (collision: {enabled: false}) the plan
+# it. The initial path is lifted over the box (solver.lift_over_obstacles;
+# straight through it the solve stalled). With collisions switched off (collision: {enabled: false}) the plan
 # goes through the box, and `dtamp check` reports the penetration.
 name: obstacle
 horizon: 6.0
