@@ -13,6 +13,7 @@ from dtamp._rotations import matrix_to_rotvec_np
 from dtamp._scene import ObstacleSpec, Pose
 from dtamp._transcription import initial_guess
 from dtamp.check import check_result
+from dtamp.cli import _describe_scene
 
 from .conftest import SCENES, compiled_batch
 
@@ -53,6 +54,9 @@ def test_the_lifted_path_clears_the_box_the_straight_path_runs_through():
     np.testing.assert_allclose(heights, scene.objects[0].start.position[2] + amplitude * np.sin(np.pi * u), atol=1e-12)
     # The box's top is 0.25 m; the block (3 cm half height) crosses it 5 cm above.
     assert 0.25 + 0.05 + 0.03 - 0.03 <= amplitude < 0.5
+    # dtamp info says so, and only when it happens.
+    assert f"initial path lifted {amplitude:.2f} m over obstacles" in _describe_scene(scene, problem)
+    assert "lifted" not in _describe_scene(straight, problem)
 
 
 def test_no_lift_without_a_crossing_with_collisions_off_or_out_of_reach():

@@ -32,7 +32,7 @@ from dtamp._lift import lift_amplitude
 from dtamp._packed import PackedTree
 from dtamp._robot import RobotModel
 from dtamp._rotations import matrix_to_rotvec_np
-from dtamp._scene import Scene
+from dtamp._scene import ObjectSpec, Scene
 
 __all__ = [
     "CONSTRAINT_POINTS",
@@ -1327,10 +1327,7 @@ def initial_guess(problem: Problem) -> np.ndarray:
             x[layout.joint[drawer.robot]] = (alpha * drawer.travel)[:, None]
             x[layout.joint_rate[drawer.robot][first + 1 : last]] = drawer.travel / _window_duration(scene, first, last)
     for j, obj in enumerate(scene.objects):
-        start_rv = matrix_to_rotvec_np(obj.start.rotation)
-        goal_rv = _closest_rotvec(matrix_to_rotvec_np(obj.goal.rotation), start_rv)
-        start = np.concatenate([obj.start.position, start_rv])
-        goal = np.concatenate([obj.goal.position, goal_rv])
+        start, goal = _object_ends(obj)
         if scene.solver.object_init in ("linear", "windows"):
             # ``windows`` (Fig. 6): object j moves only inside its window;
             # ``linear``: one window spanning the whole horizon.
@@ -1340,9 +1337,7 @@ def initial_guess(problem: Problem) -> np.ndarray:
             rates = np.zeros((nodes, 6))
             rates[first + 1 : last] = (goal - start) / _window_duration(scene, first, last)
             holder = next((dd for dd in scene.drawers if j in dd.contents), None)
-            # Over the obstacles the straight path runs through (not for an
-            # object in a drawer: it leaves the drawer with it).
-            lift = 0.0 if holder is not None else lift_amplitude(scene, j, start, goal)
+            lift = initial_lift(scene, j)
             if lift > 0.0:
                 phase = np.pi * alpha[:, 0]
                 poses[:, 2] += lift * np.sin(phase)
@@ -1387,6 +1382,25 @@ def initial_guess(problem: Problem) -> np.ndarray:
     if layout.orientation.size:
         x[layout.orientation] = 1.0 / layout.orientation.shape[-1]
     return x
+
+
+def _object_ends(obj: ObjectSpec) -> tuple[np.ndarray, np.ndarray]:
+    """Start and goal poses (position, rotation vector; the goal's nearest the start's) of the initial path."""
+    start_rv = matrix_to_rotvec_np(obj.start.rotation)
+    goal_rv = _closest_rotvec(matrix_to_rotvec_np(obj.goal.rotation), start_rv)
+    return np.concatenate([obj.start.position, start_rv]), np.concatenate([obj.goal.position, goal_rv])
+
+
+def initial_lift(scene: Scene, j: int) -> float:
+    """Amplitude (m) by which object j's initial path is lifted over obstacles; 0 when it is not.
+
+    Only ``linear`` and ``windows`` paths are lifted, and not that of an
+    object in a drawer (it leaves the drawer with it); see
+    :func:`dtamp._lift.lift_amplitude`.
+    """
+    if scene.solver.object_init not in ("linear", "windows") or any(j in d.contents for d in scene.drawers):
+        return 0.0
+    return lift_amplitude(scene, j, *_object_ends(scene.objects[j]))
 
 
 def _alternate_offsets(scene: Scene) -> np.ndarray:

@@ -95,12 +95,16 @@ def _describe_scene(scene, problem) -> str:
     for robot in scene.robots:
         pos = ", ".join(f"{v:.3f}" for v in robot.mount.position)
         lines.append(f"  {robot.name:<14} {robot.model.name:<8} {robot.model.dof} joints  mount at ({pos})")
+    from dtamp._transcription import initial_lift
+
     lines.append("objects:")
-    for obj in scene.objects:
+    for j, obj in enumerate(scene.objects):
         size = " x ".join(f"{v:g}" for v in obj.size)
         start = ", ".join(f"{v:.3f}" for v in obj.start.position)
         goal = ", ".join(f"{v:.3f}" for v in obj.goal.position)
-        lines.append(f"  {obj.name:<14} {size} m  start ({start})  goal ({goal})")
+        lift = initial_lift(scene, j)
+        lifted = f"  initial path lifted {lift:.2f} m over obstacles" if lift > 0.0 else ""
+        lines.append(f"  {obj.name:<14} {size} m  start ({start})  goal ({goal}){lifted}")
     lines.append("surfaces:")
     for surface in scene.surfaces:
         where = (
