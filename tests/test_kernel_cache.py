@@ -123,3 +123,23 @@ def test_a_resized_obstacle_gets_its_own_kernels(tmp_path, monkeypatch):
         np.testing.assert_allclose(from_kernel, direct, atol=1e-9)
         # Within the smoothing of the box-box distance (0.3 mm here).
         np.testing.assert_allclose(from_kernel, expected, atol=1e-3)
+
+
+def test_key_follows_the_fitted_collision_model(monkeypatch):
+    """A robot's capsules are baked into its world geometry: another fit (a URDF's collision
+    meshes edited in place, the chain unchanged) must give another key."""
+    import dataclasses
+
+    from dtamp.terms import collision as collision_terms
+
+    scene = dtamp.load_scene(SCENES / "obstacle.yaml")
+    base = dtamp.build_problem(scene)._kernel_key()
+    assert dtamp.build_problem(scene)._kernel_key() == base
+    fitted = collision_terms.collision_model
+
+    def longer_capsules(model):
+        cm = fitted(model)
+        return dataclasses.replace(cm, capsule_b=cm.capsule_b * 1.01)
+
+    monkeypatch.setattr(collision_terms, "collision_model", longer_capsules)
+    assert dtamp.build_problem(scene)._kernel_key() != base

@@ -78,6 +78,28 @@ class CollisionModel:
     box_in_link: np.ndarray
     self_pairs: tuple[tuple[tuple[str, int], tuple[str, int]], ...]
 
+    def digest(self) -> str:
+        """Hash of the primitives as the kernels use them (bodies, poses, sizes, self pairs).
+
+        Part of the compiled kernels' cache key: the capsules' end points and
+        the boxes' poses are baked into the robots' world geometry, and a URDF
+        edited in place (another collision mesh, the same chain) must not load
+        kernels of the old fit.
+        """
+        digest = hashlib.sha256(repr((self.capsule_link, self.box_link, self.self_pairs)).encode())
+        for array in (
+            self.capsule_body,
+            self.capsule_a,
+            self.capsule_b,
+            self.capsule_radius,
+            self.box_body,
+            self.box_rotation,
+            self.box_center,
+            self.box_half,
+        ):
+            digest.update(np.ascontiguousarray(array, dtype=np.float64).tobytes())
+        return digest.hexdigest()[:16]
+
     @property
     def primitives(self) -> list[tuple[str, int]]:
         """Every primitive id, capsules first."""

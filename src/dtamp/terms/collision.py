@@ -355,7 +355,8 @@ def hand_switch(w: jax.Array) -> jax.Array:
 
 
 def _model_key(model: RobotModel) -> tuple:
-    return (model.signature(), str(model.urdf_path), model.gripper_capsule)
+    # The fitted primitives too: their end points and poses are baked into the robot geometry.
+    return (model.signature(), str(model.urdf_path), model.gripper_capsule, collision_model(model).digest())
 
 
 class _FamilySpec:
