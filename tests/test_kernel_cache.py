@@ -143,3 +143,32 @@ def test_key_follows_the_fitted_collision_model(monkeypatch):
 
     monkeypatch.setattr(collision_terms, "collision_model", longer_capsules)
     assert dtamp.build_problem(scene)._kernel_key() != base
+
+
+def test_fit_cache_key_follows_the_gripper_and_the_collision_meshes(tmp_path, monkeypatch):
+    """The fitted collision model is cached on disk: a new end-effector offset (the gripper capsule
+    hangs from it) or an edited collision mesh must be fitted again, not read back."""
+    import dataclasses
+
+    from dtamp import _collision_model as fit
+    from dtamp._robot import get_builtin_model
+
+    monkeypatch.setenv("DTAMP_CACHE_DIR", str(tmp_path / "cache"))
+    ur5 = get_builtin_model("ur5")
+    text = ur5.urdf_path.read_bytes()
+    base = fit._fit_key(ur5, text)
+    assert fit._fit_key(ur5, text) == base
+    offset = np.array(ur5.ee_offset, dtype=float)
+    offset[:3, 3] += offset[:3, :3] @ [0.0, 0.0, 0.05]  # the gripper 5 cm further out
+    longer = dataclasses.replace(ur5, ee_offset=offset)
+    assert fit._fit_key(longer, text) != base
+    gripper = [fit.collision_model(m) for m in (ur5, longer)]
+    ends = [cm.capsule_b[cm.capsule_link.index("dtamp_gripper")] for cm in gripper]
+    np.testing.assert_allclose(np.linalg.norm(ends[1] - ends[0]), 0.05, atol=1e-9)
+    # A collision mesh rewritten in place.
+    mesh = tmp_path / "link.stl"
+    mesh.write_bytes(b"solid a\nendsolid a\n")
+    monkeypatch.setattr(fit, "_collision_meshes", lambda model, text: [mesh])
+    before = fit._fit_key(ur5, text)
+    mesh.write_bytes(b"solid b, another mesh\nendsolid b\n")
+    assert fit._fit_key(ur5, text) != before

@@ -381,12 +381,46 @@ def _select_self_pairs(model: RobotModel, cm: CollisionModel) -> list:
 _MEMORY: dict[tuple, CollisionModel] = {}
 
 
+_MESHES: dict[tuple[str, str], list[Path]] = {}
+
+
+def _collision_meshes(model: RobotModel, text: bytes) -> list[Path]:
+    """The mesh files the URDF's collision elements reference (parsed once per URDF text)."""
+    memo = (str(model.urdf_path), hashlib.sha256(text).hexdigest())
+    if memo not in _MESHES:
+        root = ET.fromstring(text)
+        names = [m.get("filename", "") for m in root.iterfind("link/collision/geometry/mesh")]
+        _MESHES[memo] = [resolve_mesh_filename(n, model.urdf_path.parent) for n in names]
+    return _MESHES[memo]
+
+
+def _fit_key(model: RobotModel, text: bytes) -> str:
+    """What a fit depends on: the URDF, the collision meshes it reads (by size and
+    modification time, so that an edited mesh is fitted again), the chain's ends,
+    the gripper capsule and the end-effector offset it hangs from."""
+    meshes = []
+    for path in _collision_meshes(model, text):
+        try:
+            stat = path.stat()
+            meshes.append((str(path), stat.st_size, stat.st_mtime_ns))
+        except OSError:
+            meshes.append((str(path), None, None))
+    described = (
+        model.root_link,
+        model.flange_link,
+        model.joint_names,
+        model.gripper_capsule,
+        np.asarray(model.ee_offset).round(12).tolist(),
+        meshes,
+        _FIT_VERSION,
+    )
+    return hashlib.sha256(text + repr(described).encode()).hexdigest()[:24]
+
+
 def collision_model(model: RobotModel) -> CollisionModel:
-    """The fitted collision model of a robot (cached in memory and on disk)."""
+    """The fitted collision model of a robot (cached in memory and on disk, see :func:`_fit_key`)."""
     text = model.urdf_path.read_bytes()
-    key = hashlib.sha256(
-        text + repr((model.root_link, model.flange_link, model.joint_names, _FIT_VERSION)).encode()
-    ).hexdigest()[:24]
+    key = _fit_key(model, text)
     memo = (str(model.urdf_path), key)
     if memo in _MEMORY:
         return _MEMORY[memo]
