@@ -137,11 +137,12 @@ def test_key_follows_the_fitted_collision_model(monkeypatch):
     assert dtamp.build_problem(scene)._kernel_key() == base
     fitted = collision_terms.collision_model
 
-    def longer_capsules(model):
+    def reversed_capsules(model):
+        # The same capsules with their ends swapped: every bound and pair list stays, only the fit differs.
         cm = fitted(model)
-        return dataclasses.replace(cm, capsule_b=cm.capsule_b * 1.01)
+        return dataclasses.replace(cm, capsule_a=cm.capsule_b, capsule_b=cm.capsule_a)
 
-    monkeypatch.setattr(collision_terms, "collision_model", longer_capsules)
+    monkeypatch.setattr(collision_terms, "collision_model", reversed_capsules)
     assert dtamp.build_problem(scene)._kernel_key() != base
 
 

@@ -397,7 +397,8 @@ def _collision_meshes(model: RobotModel, text: bytes) -> list[Path]:
 def _fit_key(model: RobotModel, text: bytes) -> str:
     """What a fit depends on: the URDF, the collision meshes it reads (by size and
     modification time, so that an edited mesh is fitted again), the chain's ends,
-    the gripper capsule and the end-effector offset it hangs from."""
+    the gripper capsule and the end-effector offset it hangs from, the rest pose
+    and this module's code."""
     meshes = []
     for path in _collision_meshes(model, text):
         try:
@@ -411,10 +412,13 @@ def _fit_key(model: RobotModel, text: bytes) -> str:
         model.joint_names,
         model.gripper_capsule,
         np.asarray(model.ee_offset).round(12).tolist(),
+        # Self pairs that collide at the rest pose are dropped.
+        np.asarray(model.default_rest).round(12).tolist(),
         meshes,
         _FIT_VERSION,
     )
-    return hashlib.sha256(text + repr(described).encode()).hexdigest()[:24]
+    # The fitting code itself, as the parsed-model cache keys by its module.
+    return hashlib.sha256(text + repr(described).encode() + Path(__file__).read_bytes()).hexdigest()[:24]
 
 
 def collision_model(model: RobotModel) -> CollisionModel:

@@ -551,7 +551,8 @@ class Problem:
 
         The kernels depend on the residual code, the family structure and the
         constants the built-in terms bake in (segment duration, surfaces,
-        robot chains). User terms may close over anything, so problems with
+        robot chains; through the collision families' keys, the fitted
+        collision models and the primitives' sizes). User terms may close over anything, so problems with
         them are not cached this way (JAX's own cache still applies).
         """
         if not all(getattr(f.residual, "__module__", "").startswith("dtamp.terms") for f in self.families):
@@ -1394,11 +1395,15 @@ def _object_ends(obj: ObjectSpec) -> tuple[np.ndarray, np.ndarray]:
 def initial_lift(scene: Scene, j: int) -> float:
     """Amplitude (m) by which object j's initial path is lifted over obstacles; 0 when it is not.
 
-    Only ``linear`` and ``windows`` paths are lifted, and not that of an
-    object in a drawer (it leaves the drawer with it); see
+    Only ``linear`` and ``windows`` paths are lifted; not that of an object
+    in a drawer (its path starts with the drawer opening), nor one whose
+    window is a single segment (no node inside it to lift); see
     :func:`dtamp._lift.lift_amplitude`.
     """
     if scene.solver.object_init not in ("linear", "windows") or any(j in d.contents for d in scene.drawers):
+        return 0.0
+    first, last = _task_windows(scene).get(f"object:{j}", (0, scene.nodes - 1))
+    if last - first < 2:
         return 0.0
     return lift_amplitude(scene, j, *_object_ends(scene.objects[j]))
 

@@ -90,13 +90,13 @@ class _Progress:
 
 
 def _describe_scene(scene, problem) -> str:
+    from dtamp._transcription import initial_lift
+
     lines = [f"scene {scene.name}  ({scene.source})", f"  horizon T = {scene.horizon:g} s, nodes N = {scene.nodes}"]
     lines.append("robots:")
     for robot in scene.robots:
         pos = ", ".join(f"{v:.3f}" for v in robot.mount.position)
         lines.append(f"  {robot.name:<14} {robot.model.name:<8} {robot.model.dof} joints  mount at ({pos})")
-    from dtamp._transcription import initial_lift
-
     lines.append("objects:")
     for j, obj in enumerate(scene.objects):
         size = " x ".join(f"{v:g}" for v in obj.size)

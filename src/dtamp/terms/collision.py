@@ -774,7 +774,7 @@ class _Builder:
             self.margin,
             lambda k: [layout.robot_segment(i, k)],
             robot.name,
-            key=("self", _model_key(robot.model), cm.self_pairs),
+            key=("self", self._model_keys[i], cm.self_pairs),
             params={"mount": robot.mount.matrix()},
         )
 
@@ -803,7 +803,7 @@ class _Builder:
             self.margin,
             lambda k: [layout.robot_segment(i, k)],
             robot.name,
-            key=("environment", _model_key(robot.model), tuple(chosen), floor_prims),
+            key=("environment", self._model_keys[i], tuple(chosen), floor_prims),
             params={"mount": robot.mount.matrix(), **self._obstacle_params()},
             # Most trial steps the line search rejects run a robot into an
             # obstacle or the floor (docs/method.md, "Trials rejected early").
@@ -849,7 +849,7 @@ class _Builder:
             self.margin,
             lambda k: [layout.robot_segment(i1, k), layout.robot_segment(i2, k)],
             f"{r1.name}/{r2.name}",
-            key=("robots", _model_key(r1.model), _model_key(r2.model), tuple(chosen)),
+            key=("robots", self._model_keys[i1], self._model_keys[i2], tuple(chosen)),
             params={"mount": r1.mount.matrix(), "mount_other": r2.mount.matrix()},
             # Second among the robots' families: arms that meet at a handover
             # reject many of the remaining trials (docs/method.md, "Trials rejected early").
@@ -883,7 +883,7 @@ class _Builder:
                     layout.weight[i, j, _neighbours(k, n_seg)],
                 ],
                 self.ctx.pair_names[i][j],
-                key=("robot_object", _model_key(robot.model), tuple(obj.size), count),
+                key=("robot_object", self._model_keys[i], tuple(obj.size), count),
                 params={"mount": robot.mount.matrix()},
                 segments=segments,
                 switch_weights=count,
