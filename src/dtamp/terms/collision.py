@@ -77,7 +77,7 @@ from dtamp._collision import (
     point_segment_distance,
     segment_closest_parameters,
 )
-from dtamp._collision_model import collision_model, point_box_distance_np
+from dtamp._collision_model import CollisionModel, collision_model, point_box_distance_np
 from dtamp._robot import RobotModel, random_configurations
 from dtamp._rotations import rotvec_to_matrix
 from dtamp._transcription import ResidualFamily, SharedTable, TranscriptionContext, register_term, take
@@ -354,9 +354,9 @@ def hand_switch(w: jax.Array) -> jax.Array:
     return u * u * (3.0 - 2.0 * u)
 
 
-def _model_key(model: RobotModel) -> tuple:
+def _model_key(model: RobotModel, fitted: CollisionModel) -> tuple:
     # The fitted primitives too: their end points and poses are baked into the robot geometry.
-    return (model.signature(), str(model.urdf_path), model.gripper_capsule, collision_model(model).digest())
+    return (model.signature(), str(model.urdf_path), model.gripper_capsule, fitted.digest())
 
 
 class _FamilySpec:
@@ -555,7 +555,7 @@ class _Builder:
         self.floor = float(floors[0].height) if floors else None
         self._tables: dict[tuple, SharedTable] = {}
         # Each robot's model key, computed once: table rows are looked up per instance.
-        self._model_keys = [_model_key(r.model) for r in self.scene.robots]
+        self._model_keys = [_model_key(r.model, cm) for r, cm in zip(self.scene.robots, self.models, strict=True)]
 
     # -- robot geometry, shared by the families --------------------------
     def robot_geometry(self, i: int, value: jax.Array, mount: jax.Array) -> jax.Array:
