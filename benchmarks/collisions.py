@@ -149,19 +149,27 @@ def measure(path: str, collisions: bool, overrides: list[str], repeat: int = REP
 
 
 def main() -> None:
-    from _common import pop_overrides
+    import argparse
 
-    argv = sys.argv[1:]
-    overrides = pop_overrides(argv)
-    repeat = REPEAT
-    if "--repeat" in argv:
-        at = argv.index("--repeat")
-        value = argv[at + 1] if at + 1 < len(argv) else ""
-        if not value.isdigit() or int(value) < 1:
-            raise SystemExit(f"--repeat: expected a whole number of solves >= 1, got {value!r}")
-        repeat = int(value)
-        del argv[at : at + 2]
-    scenes = argv or DEFAULT
+    import dtamp
+
+    # The docstring's first sentence (it wraps over two lines).
+    parser = argparse.ArgumentParser(description=" ".join((__doc__ or "").split("\n\n")[0].split()))
+    parser.add_argument("scenes", nargs="*", default=DEFAULT, help="scene files, relative to the repository root")
+    parser.add_argument("--repeat", type=int, default=REPEAT, help=f"steady solves per setting (default {REPEAT})")
+    parser.add_argument(
+        "--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE", help="change a scene field"
+    )
+    args = parser.parse_args()
+    if args.repeat < 1:
+        parser.error(f"--repeat: expected a whole number of solves >= 1, got {args.repeat}")
+    scenes, overrides, repeat = list(args.scenes), list(args.overrides), args.repeat
+    for path in scenes:
+        # Read every scene before the first (long) measurement, so that a bad one fails at once.
+        try:
+            dtamp.load_scene(ROOT / path, overrides=overrides)
+        except dtamp.SceneError as exc:
+            raise SystemExit(str(exc)) from None
     rows = []
     for path in scenes:
         for collisions in (False, True):
