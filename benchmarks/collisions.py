@@ -39,6 +39,10 @@ import platform
 import sys
 import time
 from pathlib import Path
+from typing import TYPE_CHECKING
+
+if TYPE_CHECKING:
+    from dtamp import Scene
 
 ROOT = Path(__file__).resolve().parents[1]
 DEFAULT = ["scenes/paper/chain_5.yaml", "scenes/paper/wall.yaml", "scenes/paper/no_wall.yaml"]
@@ -46,13 +50,13 @@ DEFAULT = ["scenes/paper/chain_5.yaml", "scenes/paper/wall.yaml", "scenes/paper/
 REPEAT = 5
 
 
-def measure(path: str, collisions: bool, overrides: list[str], repeat: int = REPEAT) -> dict:
+def measure(path: str, scene: Scene, collisions: bool, repeat: int = REPEAT) -> dict:
+    """The row of ``scene`` (read from ``path``) with collisions on or off."""
     import numpy as np
 
     import dtamp
     from dtamp._transcription import initial_guess
 
-    scene = dtamp.load_scene(ROOT / path, overrides=overrides)
     if not collisions:
         from _common import without_collisions
 
@@ -164,16 +168,15 @@ def main() -> None:
     if args.repeat < 1:
         parser.error(f"--repeat: expected a whole number of solves >= 1, got {args.repeat}")
     scenes, overrides, repeat = list(args.scenes), list(args.overrides), args.repeat
-    for path in scenes:
-        # Read every scene before the first (long) measurement, so that a bad one fails at once.
-        try:
-            dtamp.load_scene(ROOT / path, overrides=overrides)
-        except dtamp.SceneError as exc:
-            raise SystemExit(str(exc)) from None
+    # Every scene read before the first (long) measurement, so that a bad one fails at once.
+    try:
+        loaded = [(path, dtamp.load_scene(ROOT / path, overrides=overrides)) for path in scenes]
+    except dtamp.SceneError as exc:
+        raise SystemExit(str(exc)) from None
     rows = []
-    for path in scenes:
+    for path, scene in loaded:
         for collisions in (False, True):
-            row = measure(path, collisions, overrides, repeat)
+            row = measure(path, scene, collisions, repeat)
             rows.append(row)
             print(
                 f"{path:32s} collisions {'on ' if collisions else 'off'} rows {row['rows']:6d} "
