@@ -445,6 +445,66 @@ def test_line_search_kernel_takes_the_trial_the_cost_calls_would_take():
         assert viol_a == pytest.approx(viol_r)
 
 
+def test_linearization_queued_behind_the_line_search_is_the_plain_one():
+    """``line_search(..., linearize_after=True)`` queues the linearization at its
+    accepted trial; ``linearize`` there returns it, bitwise what a problem
+    without the queue computes after a cost evaluation at that point. It is
+    not used for other penalty weights, nor after a search that accepts none.
+    """
+    scene = dtamp.load_scene(REPO / "scenes" / "paper" / "chain_1.yaml")
+    problem, reference = dtamp.build_problem(scene), dtamp.build_problem(scene)
+    penalty, grown = (1e3, 1e6), (3e3, 3e6)
+    rng = np.random.default_rng(17)
+    x = initial_guess(problem)
+    step = rng.normal(0.0, 0.3, x.size)
+    fractions = np.array(transcription.LINE_SEARCH_FRACTIONS)
+    costs = np.array([reference.cost(x + f * step, penalty)[0] for f in fractions])
+    below = costs - 1e-9 * np.abs(costs)
+
+    def same(a, b):
+        return a[0] == b[0] and np.array_equal(a[1], b[1]) and np.array_equal(a[2], b[2]) and a[3] == b[3]
+
+    calls = []
+    kernel = problem._linearize
+
+    def counting(*args):
+        calls.append(args)
+        return kernel(*args)
+
+    problem._linearize = counting
+    for accept in (0, 3):
+        bounds = costs + 1.0
+        bounds[:accept] = below[:accept]
+        k, point, _, _ = problem.line_search(x, step, bounds, penalty, linearize_after=True)
+        assert k == accept and len(calls) == 1
+        reference.discard_reuse()
+        reference.cost(point, penalty)
+        expected = reference.linearize(point, penalty)
+        found = problem.linearize(point, penalty)
+        assert len(calls) == 1  # the queued linearization, no other
+        assert same(found, expected)
+        calls.clear()
+    # Other weights at the accepted point: linearized anew.
+    problem.line_search(x, step, costs + 1.0, penalty, linearize_after=True)
+    reference.discard_reuse()
+    assert same(problem.linearize(x + step, grown), reference.linearize(x + step, grown))
+    assert len(calls) == 2
+    # No trial accepted: the next linearization evaluates the cost and linearizes.
+    calls.clear()
+    k, _, _, _ = problem.line_search(x, step, below, penalty, linearize_after=True)
+    assert k == -1
+    reference.discard_reuse()
+    assert same(problem.linearize(x, penalty), reference.linearize(x, penalty))
+    assert len(calls) == 2
+    # Without the flag nothing is queued.
+    calls.clear()
+    problem.line_search(x, step, costs + 1.0, penalty)
+    assert not calls
+    # Plain and queued calls share one executable (a second one doubled the
+    # memory maps of a test process, which then crashed inside XLA).
+    assert kernel._cache_size() == 1
+
+
 def test_evaluations_are_reused_only_at_the_same_point_weights_and_near_distance():
     """``Problem.cost`` and ``Problem.linearize`` return their last numbers again
     only for the same point, penalty weights (and ``near``): bitwise those of a

@@ -389,7 +389,11 @@ def gauss_newton(
         # already put above its bound is rejected without evaluating the
         # collision families.
         bounds = np.array([cost + _ARMIJO * alpha * slope for alpha in LINE_SEARCH_FRACTIONS])
-        accepted_trial, trial, _, trial_objective = problem.line_search(x, step, bounds, tuple(mu), near)
+        # The linearization at the accepted trial is queued behind the search
+        # (the step model linearizes with its near rows instead).
+        accepted_trial, trial, _, trial_objective = problem.line_search(
+            x, step, bounds, tuple(mu), near, linearize_after=model is None
+        )
         accepted = trial is not None
         alpha = LINE_SEARCH_FRACTIONS[accepted_trial] if accepted else 0.0
         if not accepted:

@@ -360,11 +360,26 @@ class Problem:
         # masks: a NumPy one would make the kernel compile again (1.5 s).
         active_instances = sum(f.instances for f, s in zip(self.families, self._spec, strict=True) if s[3])
         self._no_masks = jax.device_put(np.zeros((2, active_instances), dtype=bool))
+        # The line-search result a plain linearization passes (trial 0), by
+        # whether the kernels' outputs are committed to their device (a
+        # loaded exported kernel's are): it must match a search's result,
+        # or the linearization kernel compiles a second time.
+        self._no_search: dict[bool, jax.Array] = {}
+        # The linearization queued behind the last line search, at its
+        # accepted trial (line_search(..., linearize_after=True)): the
+        # penalty weights, that trial's masks and the kernel's vector.
+        self._queued: tuple[tuple[float, float], Any, jax.Array] | None = None
         spec, tables, modelled, size, nnz = self._spec, self._tables, self._modelled, self.size, self.hessian_nnz
         keeps = self._scatter_keep
 
-        def linearize_kernel(x, penalty, buffers, masks):
+        def linearize_kernel(start, step, searched, penalty, buffers, masks):
+            # At start + 2^-k step, k the accepted trial of a line search's
+            # result ``searched`` (none accepted: trial 0, and the result is
+            # not used). A plain call passes -0, the point and k = 0: exactly
+            # the point, signed zeros included, as in Problem.cost.
             data, scatter, _ = packed.unpack(buffers)
+            k = jnp.maximum(searched[0], 0.0).astype(jnp.int32)
+            x = start + jnp.asarray(LINE_SEARCH_FRACTIONS)[k] * step
             return _linearize_impl(spec, keeps, x, penalty, data, scatter, masks[0], size, nnz)
 
         stages = _cost_stages(self.families, tables[1])
@@ -536,7 +551,7 @@ class Problem:
         loaded = _kernel_cache.load_or_export(
             self._kernel_key(),
             {
-                "linearize": (self._linearize, (x, penalty, self._buffers, self._no_masks)),
+                "linearize": (self._linearize, (x, x, jnp.zeros(4), penalty, self._buffers, self._no_masks)),
                 "cost": (self._cost, self._cost_arguments(x, x, np.zeros(LINE_SEARCH_TRIALS), 1, (1.0, 1.0), 0.0)),
             },
         )
@@ -607,10 +622,26 @@ class Problem:
             # last linearization is the main stage's first).
             cost, grad, hess, raw = last[3]
         else:
-            packed = self._linearize(x, np.asarray(penalty, dtype=np.float64), self._buffers, self._last_cost.masks)
+            queued, self._queued = self._queued, None
+            if queued is not None and queued[0] == key and queued[1] is self._last_cost.masks:
+                # Queued behind the line search whose accepted trial this is.
+                packed = queued[2]
+            else:
+                packed = self._linearize_at(x, key, self._last_cost.masks)
             cost, raw, grad, hess = self._split_linearization(packed)
             self._last_linearization = (x.copy(), key, self._last_cost.masks, (cost, grad, hess, raw))
         return cost, grad, hess, self._violations(raw)
+
+    def _linearize_at(self, x: np.ndarray, penalty: tuple[float, float], masks: jax.Array) -> jax.Array:
+        """The linearization kernel's vector at ``x`` (the kernel's point ``-0 + 1 * x``)."""
+        committed = bool(masks.committed)
+        searched = self._no_search.get(committed)
+        if searched is None:
+            zeros = np.zeros(4)
+            searched = jax.device_put(zeros, masks.sharding) if committed else jax.device_put(zeros)
+            self._no_search[committed] = searched
+        weights = np.asarray(penalty, dtype=np.float64)
+        return self._linearize(self._negative_zeros, x, searched, weights, self._buffers, masks)
 
     def discard_reuse(self, *, cost: bool = True, linearization: bool = True) -> None:
         """Forget the last cost evaluation and/or linearization, so that the next call evaluates anew.
@@ -625,6 +656,7 @@ class Problem:
             self._last_cost = None
         if linearization:
             self._last_linearization = None
+            self._queued = None
 
     def _split_linearization(self, packed: jax.Array) -> tuple[float, np.ndarray, np.ndarray, np.ndarray]:
         """The linearization kernel's vector as cost, per-family violations, J^T r and J^T J data."""
@@ -688,7 +720,14 @@ class Problem:
         return _CostPoint(point, masks, near, (float(penalty[0]), float(penalty[1])), float(total), float(objective))
 
     def line_search(
-        self, x: np.ndarray, step: np.ndarray, bounds: np.ndarray, penalty: tuple[float, float], near: float = 0.0
+        self,
+        x: np.ndarray,
+        step: np.ndarray,
+        bounds: np.ndarray,
+        penalty: tuple[float, float],
+        near: float = 0.0,
+        *,
+        linearize_after: bool = False,
     ) -> tuple[int, np.ndarray | None, float, float]:
         """The first trial ``x + 2^-k step`` whose cost is at most ``bounds[k]``, in one kernel call.
 
@@ -700,6 +739,13 @@ class Problem:
         two hand-overs between threads) per rejected trial; the kernel is the
         one :meth:`cost` calls, compiled once. The fractions are powers of
         two, so ``x + 2^-k step`` rounds the same here and on the host.
+
+        ``linearize_after``: also queue the linearization kernel behind the
+        search, at its accepted trial with the same penalty weights; the
+        next :meth:`linearize` there returns it (the same numbers as
+        without, see docs/method.md). For a caller that linearizes after
+        every accepted step (the solver without its step model); when no
+        trial is accepted, the queued work is wasted.
 
         Returns:
             (k, point, total cost, objective part) of the accepted trial
@@ -713,6 +759,12 @@ class Problem:
         if bounds.shape != (LINE_SEARCH_TRIALS,):
             raise ValueError(f"line_search: {bounds.shape} bounds, expected ({LINE_SEARCH_TRIALS},)")
         result, masks = self._cost(*self._cost_arguments(x, step, bounds, LINE_SEARCH_TRIALS, penalty, near))
+        self._queued = None
+        if linearize_after:
+            # Queued on the device behind the search, reading its accepted
+            # trial and masks there: no wait for the host in between.
+            weights = (float(penalty[0]), float(penalty[1]))
+            self._queued = (weights, masks, self._linearize(x, step, result, np.asarray(weights), self._buffers, masks))
         index, total, objective, _ = np.asarray(result)
         k = int(index)
         if k < 0:
@@ -739,9 +791,7 @@ class Problem:
         # Returns at once when the last evaluation is at this point, weights and near.
         self.cost(x, penalty, near)
         assert self._last_cost is not None
-        _, raw, grad, hess = self._split_linearization(
-            self._linearize(x, np.asarray(penalty, dtype=np.float64), self._buffers, self._no_masks)
-        )
+        _, raw, grad, hess = self._split_linearization(self._linearize_at(x, penalty, self._no_masks))
         violations = self._violations(raw)
         rows = self._near_rows(x)
         for part in rows:
