@@ -402,6 +402,19 @@ def test_active_set_linearization_equals_the_full_one(monkeypatch):
     assert stopped_after_environment
 
 
+def _chain_1_twins(seed: int, scale: float):
+    """Two problems of chain_1 (one checked, one the reference), its initial guess and a random step."""
+    scene = dtamp.load_scene(REPO / "scenes" / "paper" / "chain_1.yaml")
+    problem, reference = dtamp.build_problem(scene), dtamp.build_problem(scene)
+    x = initial_guess(problem)
+    return problem, reference, x, np.random.default_rng(seed).normal(0.0, scale, x.size)
+
+
+def _same_linearization(a, b) -> bool:
+    """Bitwise equal ``Problem.linearize`` results (cost, J^T r, J^T J data, violations)."""
+    return a[0] == b[0] and np.array_equal(a[1], b[1]) and np.array_equal(a[2], b[2]) and a[3] == b[3]
+
+
 def test_line_search_kernel_takes_the_trial_the_cost_calls_would_take():
     """One ``Problem.line_search`` call accepts the first trial that one ``cost`` call per trial would.
 
@@ -411,13 +424,8 @@ def test_line_search_kernel_takes_the_trial_the_cost_calls_would_take():
     linearization at it (reusing its evaluation) equals the one after a
     fresh cost evaluation.
     """
-    scene = dtamp.load_scene(REPO / "scenes" / "paper" / "chain_1.yaml")
-    problem = dtamp.build_problem(scene)
-    reference = dtamp.build_problem(scene)
+    problem, reference, x, step = _chain_1_twins(seed=11, scale=0.3)
     penalty = (1e3, 1e6)
-    rng = np.random.default_rng(11)
-    x = initial_guess(problem)
-    step = rng.normal(0.0, 0.3, x.size)
     fractions = np.array(transcription.LINE_SEARCH_FRACTIONS)
     costs = np.array([reference.cost(x + f * step, penalty) for f in fractions])
     assert len(set(costs[:, 0])) == len(fractions)  # distinct trials, so the index is checked
@@ -451,18 +459,11 @@ def test_linearization_queued_behind_the_line_search_is_the_plain_one():
     without the queue computes after a cost evaluation at that point. It is
     not used for other penalty weights, nor after a search that accepts none.
     """
-    scene = dtamp.load_scene(REPO / "scenes" / "paper" / "chain_1.yaml")
-    problem, reference = dtamp.build_problem(scene), dtamp.build_problem(scene)
+    problem, reference, x, step = _chain_1_twins(seed=17, scale=0.3)
     penalty, grown = (1e3, 1e6), (3e3, 3e6)
-    rng = np.random.default_rng(17)
-    x = initial_guess(problem)
-    step = rng.normal(0.0, 0.3, x.size)
     fractions = np.array(transcription.LINE_SEARCH_FRACTIONS)
     costs = np.array([reference.cost(x + f * step, penalty)[0] for f in fractions])
     below = costs - 1e-9 * np.abs(costs)
-
-    def same(a, b):
-        return a[0] == b[0] and np.array_equal(a[1], b[1]) and np.array_equal(a[2], b[2]) and a[3] == b[3]
 
     calls = []
     kernel = problem._linearize
@@ -482,19 +483,19 @@ def test_linearization_queued_behind_the_line_search_is_the_plain_one():
         expected = reference.linearize(point, penalty)
         found = problem.linearize(point, penalty)
         assert len(calls) == 1  # the queued linearization, no other
-        assert same(found, expected)
+        assert _same_linearization(found, expected)
         calls.clear()
     # Other weights at the accepted point: linearized anew.
     problem.line_search(x, step, costs + 1.0, penalty, linearize_after=True)
     reference.discard_reuse()
-    assert same(problem.linearize(x + step, grown), reference.linearize(x + step, grown))
+    assert _same_linearization(problem.linearize(x + step, grown), reference.linearize(x + step, grown))
     assert len(calls) == 2
     # No trial accepted: the next linearization evaluates the cost and linearizes.
     calls.clear()
     k, _, _, _ = problem.line_search(x, step, below, penalty, linearize_after=True)
     assert k == -1
     reference.discard_reuse()
-    assert same(problem.linearize(x, penalty), reference.linearize(x, penalty))
+    assert _same_linearization(problem.linearize(x, penalty), reference.linearize(x, penalty))
     assert len(calls) == 2
     # Without the flag nothing is queued.
     calls.clear()
@@ -509,12 +510,8 @@ def test_evaluations_are_reused_only_at_the_same_point_weights_and_near_distance
     """``Problem.cost`` and ``Problem.linearize`` return their last numbers again
     only for the same point, penalty weights (and ``near``): bitwise those of a
     fresh problem's evaluation; a change of any of them evaluates anew."""
-    scene = dtamp.load_scene(REPO / "scenes" / "paper" / "chain_1.yaml")
-    problem, reference = dtamp.build_problem(scene), dtamp.build_problem(scene)
+    problem, reference, x, step = _chain_1_twins(seed=5, scale=0.1)
     penalty, grown = (1e3, 1e6), (3e3, 3e6)
-    rng = np.random.default_rng(5)
-    x = initial_guess(problem)
-    step = rng.normal(0.0, 0.1, x.size)
     bounds = np.full(transcription.LINE_SEARCH_TRIALS, np.inf)
     k, point, total, objective = problem.line_search(x, step, bounds, penalty)
     assert k == 0
@@ -526,18 +523,15 @@ def test_evaluations_are_reused_only_at_the_same_point_weights_and_near_distance
     moved[0] = np.nextafter(moved[0], np.inf)
     assert problem.cost(moved, penalty) == reference.cost(moved, penalty)
 
-    def same(a, b):
-        return a[0] == b[0] and np.array_equal(a[1], b[1]) and np.array_equal(a[2], b[2]) and a[3] == b[3]
-
     first = problem.linearize(point, penalty)
     assert problem.linearize(point, penalty)[1] is first[1]  # reused
     problem.discard_reuse(cost=False)
     fresh = problem.linearize(point, penalty)
-    assert fresh[1] is not first[1] and same(fresh, first)
-    assert same(first, reference.linearize(point, penalty))
+    assert fresh[1] is not first[1] and _same_linearization(fresh, first)
+    assert _same_linearization(first, reference.linearize(point, penalty))
     other = problem.linearize(point, grown)
-    assert same(other, reference.linearize(point, grown)) and not same(other, first)
-    assert same(problem.linearize(moved, penalty), reference.linearize(moved, penalty))
+    assert _same_linearization(other, reference.linearize(point, grown)) and not _same_linearization(other, first)
+    assert _same_linearization(problem.linearize(moved, penalty), reference.linearize(moved, penalty))
 
 
 def test_shared_robot_geometry_gives_the_same_cost():
