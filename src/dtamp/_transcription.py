@@ -615,7 +615,7 @@ class Problem:
         if self._last_cost is None or not np.array_equal(self._last_cost.x, x):
             self.cost(x, penalty)
         assert self._last_cost is not None
-        key = (float(penalty[0]), float(penalty[1]))
+        key = _penalty_key(penalty)
         last = self._last_linearization
         if last is not None and last[1] == key and last[2] is self._last_cost.masks and np.array_equal(last[0], x):
             # The same point, weights and masks: the same numbers (the warm-up's
@@ -690,7 +690,7 @@ class Problem:
             math.isinf(bound)
             and last is not None
             and last.near == near
-            and last.penalty == (float(penalty[0]), float(penalty[1]))
+            and last.penalty == _penalty_key(penalty)
             and np.array_equal(last.x, x)
         ):
             # Evaluated already (the accepted trial of the last line search,
@@ -717,7 +717,7 @@ class Problem:
 
     @staticmethod
     def _cost_point(point: np.ndarray, masks: Any, near: float, penalty, total: float, objective: float) -> _CostPoint:
-        return _CostPoint(point, masks, near, (float(penalty[0]), float(penalty[1])), float(total), float(objective))
+        return _CostPoint(point, masks, near, _penalty_key(penalty), float(total), float(objective))
 
     def line_search(
         self,
@@ -763,7 +763,7 @@ class Problem:
         if linearize_after:
             # Queued on the device behind the search, reading its accepted
             # trial and masks there: no wait for the host in between.
-            weights = (float(penalty[0]), float(penalty[1]))
+            weights = _penalty_key(penalty)
             self._queued = (weights, masks, self._linearize(x, step, result, np.asarray(weights), self._buffers, masks))
         index, total, objective, _ = np.asarray(result)
         k = int(index)
@@ -876,6 +876,11 @@ class Problem:
                 )
         details.sort(key=lambda d: -d["amount"])
         return details
+
+
+def _penalty_key(penalty: Sequence[float]) -> tuple[float, float]:
+    """The penalty weights as Python floats: how reused evaluations and the queued linearization are keyed."""
+    return float(penalty[0]), float(penalty[1])
 
 
 def take(array: jax.Array, indices: jax.Array) -> jax.Array:
