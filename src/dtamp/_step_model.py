@@ -134,28 +134,30 @@ class CollisionCubicModel:
             data -= rows.hessian(2.25 * rows.weight * v)
             gradient -= rows.gradient(-1.5 * rows.weight * v**2)
         lower = sp.csc_matrix((data, self.rows, self.indptr), shape=(self.size, self.size))
+        upper = lower.T  # made once: a transpose per product took a tenth of a step
         diagonal = data[self.diagonal]
 
-        def quadratic(d: np.ndarray) -> np.ndarray:
-            return lower @ d + lower.T @ d - diagonal * d + damping * d
-
-        def model(d: np.ndarray) -> float:
-            value = 0.5 * d @ quadratic(d) + gradient @ d
+        def evaluate(d: np.ndarray) -> tuple[float, np.ndarray, np.ndarray]:
+            """The model at d, with the quadratic part's product and the rows' violations there,
+            which the next Newton step at an accepted point reuses."""
+            product = lower @ d + upper @ d - diagonal * d + damping * d
+            value = 0.5 * d @ product + gradient @ d
+            violation = np.zeros(0)
             if rows.count:
-                value += 0.5 * rows.weight @ rows.violation(d) ** 3
-            return float(value)
+                violation = rows.violation(d)
+                value += 0.5 * rows.weight @ violation**3
+            return float(value), product, violation
 
         d = np.zeros(self.size)
-        current = model(d)
+        current, product, violation = evaluate(d)
         start = current
         for _ in range(self.newton_steps):
-            g = quadratic(d) + gradient
+            g = product + gradient
             matrix = data.copy()
             matrix[self.diagonal] += damping
             if rows.count:
-                v = rows.violation(d)
-                g -= rows.gradient(1.5 * rows.weight * v**2)
-                matrix += rows.hessian(3.0 * rows.weight * v)
+                g -= rows.gradient(1.5 * rows.weight * violation**2)
+                matrix += rows.hessian(3.0 * rows.weight * violation)
             newton = -solve(matrix, g)
             slope = float(g @ newton)
             # -slope / 2 estimates what the model can still lose (the Newton
@@ -164,13 +166,14 @@ class CollisionCubicModel:
                 break
             fraction = 1.0
             while fraction >= _MIN_FRACTION:
-                trial = model(d + fraction * newton)
+                point = d + fraction * newton
+                trial, trial_product, trial_violation = evaluate(point)
                 if trial <= current + _ARMIJO * fraction * slope:
                     break
                 fraction *= 0.5
             else:
                 break
-            d = d + fraction * newton
+            d, product, violation = point, trial_product, trial_violation
             current = trial
             if np.max(np.abs(fraction * newton)) < _INNER_STEP_TOLERANCE:
                 break
