@@ -102,4 +102,7 @@ def _release_compiled_kernels():
     yield
     import jax
 
+    from dtamp import _kernel_cache
+
+    _kernel_cache.forget_compiled()
     jax.clear_caches()

@@ -1,5 +1,7 @@
 """The exported-kernel cache: a second problem of the same structure loads, a different one does not."""
 
+import json
+
 import numpy as np
 
 import dtamp
@@ -15,12 +17,16 @@ def test_exported_kernels_are_reused_and_agree(tmp_path, monkeypatch):
     first = dtamp.build_problem(scene)
     first.compile()
     stored = sorted(p.name for p in (tmp_path / "jax" / "dtamp-kernels").iterdir())
-    # The linearization and the cost (which is also the line search).
-    assert len(stored) == 2 and all(name.endswith(".bin") for name in stored)
+    # The linearization and the cost (which is also the line search), and the families' row counts.
+    key = first._kernel_key()
+    assert stored == [f"{key}-cost.bin", f"{key}-linearize.bin", f"{key}-rows.json"]
 
     second = dtamp.build_problem(scene)
-    assert second._kernel_key() == first._kernel_key()
+    assert second._kernel_key() == key
+    # From disk, not from the kernels this process keeps.
+    _kernel_cache.forget_compiled()
     second.compile()
+    assert second._linearize is not first._linearize
     assert sorted(p.name for p in (tmp_path / "jax" / "dtamp-kernels").iterdir()) == stored  # loaded, not re-exported
     x = np.random.default_rng(0).normal(0.0, 0.1, first.size)
     a, b = first.linearize(x, (1e3, 1e6)), second.linearize(x, (1e3, 1e6))
@@ -73,7 +79,8 @@ def test_objective_weights_are_arguments_not_baked_constants(tmp_path, monkeypat
     assert second._kernel_key() == first._kernel_key()
     first.compile()
     second.compile()
-    assert len(list((tmp_path / "jax" / "dtamp-kernels").iterdir())) == 2  # one linearize, one cost
+    stored = [p.name for p in (tmp_path / "jax" / "dtamp-kernels").iterdir()]
+    assert sum(name.endswith(".bin") for name in stored) == 2  # one linearize, one cost
     x = np.random.default_rng(1).normal(0.0, 0.2, first.size)
     name = "joint_velocity"
     only = [f for f in first.families if f.name == name]
@@ -173,3 +180,68 @@ def test_fit_cache_key_follows_the_gripper_and_the_collision_meshes(tmp_path, mo
     before = fit._fit_key(ur5, text)
     mesh.write_bytes(b"solid b, another mesh\nendsolid b\n")
     assert fit._fit_key(ur5, text) != before
+
+
+def test_row_counts_are_stored_by_key_and_counted_again_when_unusable(tmp_path, monkeypatch):
+    """Building a problem traces no residual when its row counts are stored; a bad entry is recounted."""
+    monkeypatch.setenv("DTAMP_CACHE_DIR", str(tmp_path / "jax"))
+    monkeypatch.setattr(_kernel_cache, "_ROWS", {})
+    scene = dtamp.load_scene(SCENES / "paper" / "chain_1.yaml")
+    counted = dtamp.build_problem(scene)
+    path = tmp_path / "jax" / "dtamp-kernels" / f"{counted._kernel_key()}-rows.json"
+    assert path.is_file()
+    expected = [counted._rows_per_instance[id(f)] for f in counted.families]
+    assert json.loads(path.read_text()) == expected and counted.rows == sum(
+        f.instances * n for f, n in zip(counted.families, expected, strict=True)
+    )
+
+    traced = []
+    original = transcription.Problem._family_rows
+
+    def counting(fam):
+        traced.append(fam.name)
+        return original(fam)
+
+    monkeypatch.setattr(transcription.Problem, "_family_rows", staticmethod(counting))
+    # Another process: nothing in memory, the file read back.
+    monkeypatch.setattr(_kernel_cache, "_ROWS", {})
+    again = dtamp.build_problem(scene)
+    assert traced == [] and again.rows == counted.rows
+    # Malformed entries (a count missing, a negative or a non-number) are counted again and rewritten.
+    malformed = [json.dumps(expected[:-1]), json.dumps([-1] * len(expected)), json.dumps(["3"] * len(expected))]
+    for bad in ["[1, 2", *malformed]:
+        path.write_text(bad)
+        monkeypatch.setattr(_kernel_cache, "_ROWS", {})
+        traced.clear()
+        rebuilt = dtamp.build_problem(scene)
+        assert len(traced) == len(expected) and rebuilt.rows == counted.rows
+        assert json.loads(path.read_text()) == expected
+
+
+def test_a_problem_of_the_same_structure_reuses_the_compiled_kernels(tmp_path, monkeypatch):
+    """Within a process the kernels of a key are compiled (or loaded) once; another cache folder gets its own."""
+    monkeypatch.setenv("DTAMP_CACHE_DIR", str(tmp_path / "a"))
+    scene = dtamp.load_scene(SCENES / "paper" / "chain_1.yaml")
+    first = dtamp.build_problem(scene)
+    first.compile()
+    second = dtamp.build_problem(scene.replace(solver=scene.solver))
+    second.compile()
+    assert second._linearize is first._linearize and second._cost is first._cost
+    # The reused kernels read the second problem's own buffers: the same numbers at the same point.
+    x = np.random.default_rng(2).normal(0.0, 0.1, first.size)
+    np.testing.assert_array_equal(first.linearize(x, (1e3, 1e6))[2], second.linearize(x, (1e3, 1e6))[2])
+    # A problem of another structure gets other kernels.
+    other = dtamp.build_problem(dtamp.load_scene(SCENES / "paper" / "chain_2.yaml"))
+    other.compile()
+    assert other._linearize is not first._linearize
+    # Another cache folder: exported there, not taken from memory.
+    monkeypatch.setenv("DTAMP_CACHE_DIR", str(tmp_path / "b"))
+    third = dtamp.build_problem(scene)
+    third.compile()
+    assert third._linearize is not first._linearize
+    assert sum(p.name.endswith(".bin") for p in (tmp_path / "b" / "dtamp-kernels").iterdir()) == 2
+    # Only the last few keys are kept.
+    for n in range(_kernel_cache.COMPILED_KEPT + 1):
+        _kernel_cache.remember_compiled(f"key-{n}", object())
+    assert _kernel_cache.compiled("key-0") is None
+    assert _kernel_cache.compiled(f"key-{_kernel_cache.COMPILED_KEPT}") is not None

@@ -8,16 +8,27 @@ dtamp source code, the JAX version and backend, and the problem's structure
 and baked-in constants (see ``Problem._kernel_key``). A later process with
 the same key deserializes them, and XLA compilation then hits JAX's cache.
 Any failure falls back to tracing, so the cache can only cost time.
+
+Two more things are kept by the same key. The row count of every family's
+instances (``jax.eval_shape`` of each residual: about 1.8 s of building
+wall.yaml's problem) is stored next to the kernels. And within one process
+the jitted kernels of the last few keys are remembered, so that a second
+problem of the same structure (a parameter sweep, ``benchmarks/robustness.py``,
+the test suite) neither loads nor compiles them again: loading wall.yaml's two
+executables from JAX's cache took about 1.6 s of a 2.2 s ``Problem.compile``.
 """
 
 from __future__ import annotations
 
 import hashlib
+import json
 import os
 import tempfile
-from collections.abc import Callable
+from collections import OrderedDict
+from collections.abc import Callable, Sequence
 from functools import lru_cache
 from pathlib import Path
+from typing import Any
 
 import jax
 
@@ -73,6 +84,85 @@ def load_or_export(key: str | None, kernels: dict[str, tuple[Callable, tuple]]) 
         return out
     except Exception:  # noqa: BLE001 - a broken cache entry must never break a solve
         return None
+
+
+#: Jitted kernels compiled in this process, by cache folder and key, the
+#: most recently used last. Each holds its executables (tens of MB for the
+#: larger scenes), so only a few are kept.
+_COMPILED: OrderedDict[tuple[str, str], Any] = OrderedDict()
+COMPILED_KEPT = 4
+#: Row counts per family by cache folder and key (what :func:`row_counts` read or counted).
+_ROWS: dict[tuple[str, str], tuple[int, ...]] = {}
+
+
+def compiled(key: str | None) -> Any | None:
+    """The kernels :func:`remember_compiled` kept for ``key`` in this process (None: not kept).
+
+    Keyed by the cache folder as well, so that a process that changes
+    ``DTAMP_CACHE_DIR`` still writes its kernels there.
+    """
+    if key is None:
+        return None
+    entry = (str(_folder()), key)
+    value = _COMPILED.get(entry)
+    if value is not None:
+        _COMPILED.move_to_end(entry)
+    return value
+
+
+def remember_compiled(key: str | None, value: Any) -> None:
+    """Keep ``value`` (a problem's jitted kernels) for later problems with ``key``."""
+    if key is None:
+        return
+    _COMPILED[(str(_folder()), key)] = value
+    _COMPILED.move_to_end((str(_folder()), key))
+    while len(_COMPILED) > COMPILED_KEPT:
+        _COMPILED.popitem(last=False)
+
+
+def forget_compiled() -> None:
+    """Drop the kernels kept in this process (their executables are freed with the last problem using them)."""
+    _COMPILED.clear()
+
+
+def row_counts(key: str | None, families: int, count: Callable[[], Sequence[int]]) -> tuple[int, ...]:
+    """The rows per instance of each of ``families`` families, read back by ``key`` or counted by ``count()``.
+
+    The kernels' shapes follow from these counts, so the key that identifies
+    the kernels identifies them too. A missing, unreadable or malformed entry
+    (not ``families`` whole numbers) is counted again and stored; ``key``
+    None (user terms) is always counted.
+    """
+    if key is None:
+        return tuple(int(n) for n in count())
+    folder = _folder()
+    # By folder as well, like the kernels: a new cache folder gets its entry.
+    entry = (str(folder), key)
+    if entry in _ROWS and len(_ROWS[entry]) == families:
+        return _ROWS[entry]
+    path = None if folder is None else folder / f"{key}-rows.json"
+    rows: tuple[int, ...] | None = None
+    if path is not None and path.is_file():
+        try:
+            stored = json.loads(path.read_text())
+            if (
+                isinstance(stored, list)
+                and len(stored) == families
+                and all(isinstance(n, int) and not isinstance(n, bool) and n >= 0 for n in stored)
+            ):
+                rows = tuple(stored)
+        except (OSError, ValueError):
+            rows = None
+    if rows is None:
+        rows = tuple(int(n) for n in count())
+        if path is not None:
+            try:
+                path.parent.mkdir(parents=True, exist_ok=True)
+                _write_atomic(path, json.dumps(list(rows)).encode())
+            except OSError:
+                pass  # an unwritable cache only costs the count next time
+    _ROWS[entry] = rows
+    return rows
 
 
 def _write_atomic(path: Path, data: bytes | bytearray) -> None:

@@ -474,26 +474,6 @@ class Problem:
             (f.indices.astype(np.int32), jax.tree_util.tree_map(np.asarray, f.params), np.float64(f.weight))
             for f in self.families
         )
-        self._rows_per_instance = {id(f): self._family_rows(f) for f in self.families}
-        # The families the solver's step model may take rows from.
-        self._modelled = tuple(f.kind == "inequality" for f in self.families)
-        # Per family and run of instances, where its L x L Jacobian block goes
-        # in the J^T J data (``hessian_nnz`` above the diagonal), for the
-        # step model's host-side blocks (:meth:`_near_rows`).
-        self._run_targets = tuple(run_targets)
-        self._lower_target_cache: dict[int, np.ndarray] = {}
-        self._spec = tuple(
-            (
-                f.residual,
-                f.kind,
-                f.linearize or self._jacobian_mode(f),
-                _active_capacity(f),
-                run,
-                f.batch_residual or jax.vmap(f.residual),
-            )
-            for f, run in zip(self.families, self._runs, strict=True)
-        )
-        self.rows = int(sum(f.instances * self._rows_per_instance[id(f)] for f in self.families))
         tables: dict[str, SharedTable] = {}
         for f in self.families:
             for table, _ in f.shared:
@@ -512,6 +492,33 @@ class Problem:
             tuple(tuple(rows.astype(np.int32) for _, rows in f.shared) for f in self.families),
         )
         self._table_shapes = [(k, tables[k].indices.shape) for k in order]
+        # The kernels' identity (None with user terms), and by it the rows of
+        # each family's instances: tracing every residual to count them took
+        # most of building a problem (wall.yaml: 1.8 of 2.1 s).
+        self._key = self._kernel_key()
+        counts = _kernel_cache.row_counts(
+            self._key, len(self.families), lambda: [self._family_rows(f) for f in self.families]
+        )
+        self._rows_per_instance = {id(f): n for f, n in zip(self.families, counts, strict=True)}
+        self.rows = int(sum(f.instances * self._rows_per_instance[id(f)] for f in self.families))
+        # The families the solver's step model may take rows from.
+        self._modelled = tuple(f.kind == "inequality" for f in self.families)
+        # Per family and run of instances, where its L x L Jacobian block goes
+        # in the J^T J data (``hessian_nnz`` above the diagonal), for the
+        # step model's host-side blocks (:meth:`_near_rows`).
+        self._run_targets = tuple(run_targets)
+        self._lower_target_cache: dict[int, np.ndarray] = {}
+        self._spec = tuple(
+            (
+                f.residual,
+                f.kind,
+                f.linearize or self._jacobian_mode(f),
+                _active_capacity(f),
+                run,
+                f.batch_residual or jax.vmap(f.residual),
+            )
+            for f, run in zip(self.families, self._runs, strict=True)
+        )
 
     def _jacobian_mode(self, fam: ResidualFamily) -> str:
         if fam.jacobian != "auto":
@@ -547,18 +554,28 @@ class Problem:
         return time.perf_counter() - start
 
     def _compile_kernels(self) -> None:
-        x, penalty = jnp.zeros(self.size), jnp.ones(2)
-        loaded = _kernel_cache.load_or_export(
-            self._kernel_key(),
-            {
-                "linearize": (self._linearize, (x, x, jnp.zeros(4), penalty, self._buffers, self._no_masks)),
-                "cost": (self._cost, self._cost_arguments(x, x, np.zeros(LINE_SEARCH_TRIALS), 1, (1.0, 1.0), 0.0)),
-            },
-        )
-        if loaded is not None:
-            self._linearize, self._cost = jax.jit(loaded["linearize"]), jax.jit(loaded["cost"])
+        # A problem of the same structure compiled earlier in this process:
+        # its kernels take this one's buffers as arguments, so they serve.
+        kept = _kernel_cache.compiled(self._key)
+        if kept is not None:
+            self._linearize, self._cost = kept
+        else:
+            x, penalty = jnp.zeros(self.size), jnp.ones(2)
+            loaded = _kernel_cache.load_or_export(
+                self._key,
+                {
+                    "linearize": (self._linearize, (x, x, jnp.zeros(4), penalty, self._buffers, self._no_masks)),
+                    "cost": (
+                        self._cost,
+                        self._cost_arguments(x, x, np.zeros(LINE_SEARCH_TRIALS), 1, (1.0, 1.0), 0.0),
+                    ),
+                },
+            )
+            if loaded is not None:
+                self._linearize, self._cost = jax.jit(loaded["linearize"]), jax.jit(loaded["cost"])
         self.linearize(np.zeros(self.size), (1.0, 1.0))
         self.cost(np.zeros(self.size), (1.0, 1.0))
+        _kernel_cache.remember_compiled(self._key, (self._linearize, self._cost))
         self._compiled = True
 
     def _kernel_key(self) -> str | None:
