@@ -221,7 +221,8 @@ def test_row_counts_are_stored_by_key_and_counted_again_when_unusable(tmp_path, 
 def test_a_problem_of_the_same_structure_reuses_the_compiled_kernels(tmp_path, monkeypatch):
     """Within a process the kernels of a key are compiled (or loaded) once; another cache folder gets its own."""
     monkeypatch.setenv("DTAMP_CACHE_DIR", str(tmp_path / "a"))
-    scene = dtamp.load_scene(SCENES / "paper" / "chain_1.yaml")
+    # Without collisions: small kernels, compiled three times from an empty cache here.
+    scene = dtamp.load_scene(SCENES / "paper" / "chain_1.yaml", overrides=["collision.enabled=false"])
     first = dtamp.build_problem(scene)
     first.compile()
     second = dtamp.build_problem(scene.replace(solver=scene.solver))
@@ -230,10 +231,9 @@ def test_a_problem_of_the_same_structure_reuses_the_compiled_kernels(tmp_path, m
     # The reused kernels read the second problem's own buffers: the same numbers at the same point.
     x = np.random.default_rng(2).normal(0.0, 0.1, first.size)
     np.testing.assert_array_equal(first.linearize(x, (1e3, 1e6))[2], second.linearize(x, (1e3, 1e6))[2])
-    # A problem of another structure gets other kernels.
-    other = dtamp.build_problem(dtamp.load_scene(SCENES / "paper" / "chain_2.yaml"))
-    other.compile()
-    assert other._linearize is not first._linearize
+    # A problem of another structure finds none kept (the segment duration is baked in).
+    other = dtamp.build_problem(scene.replace(horizon=7.0))
+    assert other._kernel_key() != first._kernel_key() and _kernel_cache.compiled(other._kernel_key()) is None
     # Another cache folder: exported there, not taken from memory.
     monkeypatch.setenv("DTAMP_CACHE_DIR", str(tmp_path / "b"))
     third = dtamp.build_problem(scene)
