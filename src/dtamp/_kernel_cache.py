@@ -87,8 +87,8 @@ def load_or_export(key: str | None, kernels: dict[str, tuple[Callable, tuple]]) 
 
 
 #: Jitted kernels compiled in this process, by cache folder and key, the
-#: most recently used last. Each holds its executables (tens of MB for the
-#: larger scenes), so only a few are kept.
+#: most recently used last. Each holds its executables after the problems
+#: that made them are gone, so only a few are kept.
 _COMPILED: OrderedDict[tuple[str, str], Any] = OrderedDict()
 COMPILED_KEPT = 4
 #: Row counts per family by cache folder and key (what :func:`row_counts` read or counted).
