@@ -225,7 +225,7 @@ def test_a_problem_of_the_same_structure_reuses_the_compiled_kernels(tmp_path, m
     scene = dtamp.load_scene(SCENES / "paper" / "chain_1.yaml", overrides=["collision.enabled=false"])
     first = dtamp.build_problem(scene)
     first.compile()
-    second = dtamp.build_problem(scene.replace(solver=scene.solver))
+    second = dtamp.build_problem(scene)
     second.compile()
     assert second._linearize is first._linearize and second._cost is first._cost
     # The reused kernels read the second problem's own buffers: the same numbers at the same point.

@@ -95,15 +95,17 @@ COMPILED_KEPT = 4
 _ROWS: dict[tuple[str, str], tuple[int, ...]] = {}
 
 
-def compiled(key: str | None) -> Any | None:
-    """The kernels :func:`remember_compiled` kept for ``key`` in this process (None: not kept).
+def _entry(key: str) -> tuple[str, str]:
+    """What the in-process caches are keyed by: the cache folder as well as the key, so that a
+    process that changes ``DTAMP_CACHE_DIR`` still writes its entries there."""
+    return str(_folder()), key
 
-    Keyed by the cache folder as well, so that a process that changes
-    ``DTAMP_CACHE_DIR`` still writes its kernels there.
-    """
+
+def compiled(key: str | None) -> Any | None:
+    """The kernels :func:`remember_compiled` kept for ``key`` in this process (None: not kept)."""
     if key is None:
         return None
-    entry = (str(_folder()), key)
+    entry = _entry(key)
     value = _COMPILED.get(entry)
     if value is not None:
         _COMPILED.move_to_end(entry)
@@ -114,8 +116,9 @@ def remember_compiled(key: str | None, value: Any) -> None:
     """Keep ``value`` (a problem's jitted kernels) for later problems with ``key``."""
     if key is None:
         return
-    _COMPILED[(str(_folder()), key)] = value
-    _COMPILED.move_to_end((str(_folder()), key))
+    entry = _entry(key)
+    _COMPILED[entry] = value
+    _COMPILED.move_to_end(entry)
     while len(_COMPILED) > COMPILED_KEPT:
         _COMPILED.popitem(last=False)
 
@@ -135,9 +138,7 @@ def row_counts(key: str | None, families: int, count: Callable[[], Sequence[int]
     """
     if key is None:
         return tuple(int(n) for n in count())
-    folder = _folder()
-    # By folder as well, like the kernels: a new cache folder gets its entry.
-    entry = (str(folder), key)
+    folder, entry = _folder(), _entry(key)
     if entry in _ROWS and len(_ROWS[entry]) == families:
         return _ROWS[entry]
     path = None if folder is None else folder / f"{key}-rows.json"
@@ -152,7 +153,7 @@ def row_counts(key: str | None, families: int, count: Callable[[], Sequence[int]
             ):
                 rows = tuple(stored)
         except (OSError, ValueError):
-            rows = None
+            pass  # unreadable: counted again below
     if rows is None:
         rows = tuple(int(n) for n in count())
         if path is not None:
