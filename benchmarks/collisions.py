@@ -198,6 +198,8 @@ def main() -> None:
         from dtamp._config import cpu_pool_threads
 
         out = {
+            # The day and hour too: this machine's speed swings within a day.
+            "date": time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime()),
             "machine": platform.platform(),
             "cpu": cpu_model(),
             "python": sys.version.split()[0],
