@@ -95,17 +95,17 @@ COMPILED_KEPT = 4
 _ROWS: dict[tuple[str, str], tuple[int, ...]] = {}
 
 
-def _entry(key: str) -> tuple[str, str]:
-    """What the in-process caches are keyed by: the cache folder as well as the key, so that a
-    process that changes ``DTAMP_CACHE_DIR`` still writes its entries there."""
-    return str(_folder()), key
+def _entry(key: str, folder: Path | None) -> tuple[str, str]:
+    """What the in-process caches are keyed by: the cache folder (:func:`_folder`) as well as the
+    key, so that a process that changes ``DTAMP_CACHE_DIR`` still writes its entries there."""
+    return str(folder), key
 
 
 def compiled(key: str | None) -> Any | None:
     """The kernels :func:`remember_compiled` kept for ``key`` in this process (None: not kept)."""
     if key is None:
         return None
-    entry = _entry(key)
+    entry = _entry(key, _folder())
     value = _COMPILED.get(entry)
     if value is not None:
         _COMPILED.move_to_end(entry)
@@ -116,7 +116,7 @@ def remember_compiled(key: str | None, value: Any) -> None:
     """Keep ``value`` (a problem's jitted kernels) for later problems with ``key``."""
     if key is None:
         return
-    entry = _entry(key)
+    entry = _entry(key, _folder())
     _COMPILED[entry] = value
     _COMPILED.move_to_end(entry)
     while len(_COMPILED) > COMPILED_KEPT:
@@ -138,7 +138,8 @@ def row_counts(key: str | None, families: int, count: Callable[[], Sequence[int]
     """
     if key is None:
         return tuple(int(n) for n in count())
-    folder, entry = _folder(), _entry(key)
+    folder = _folder()
+    entry = _entry(key, folder)
     if entry in _ROWS and len(_ROWS[entry]) == families:
         return _ROWS[entry]
     path = None if folder is None else folder / f"{key}-rows.json"

@@ -558,21 +558,23 @@ class Problem:
         # its kernels take this one's buffers as arguments, so they serve.
         kept = _kernel_cache.compiled(self._key)
         if kept is not None:
+            # Already compiled for these shapes: no warm-up calls.
             self._linearize, self._cost = kept
-        else:
-            x, penalty = jnp.zeros(self.size), jnp.ones(2)
-            loaded = _kernel_cache.load_or_export(
-                self._key,
-                {
-                    "linearize": (self._linearize, (x, x, jnp.zeros(4), penalty, self._buffers, self._no_masks)),
-                    "cost": (
-                        self._cost,
-                        self._cost_arguments(x, x, np.zeros(LINE_SEARCH_TRIALS), 1, (1.0, 1.0), 0.0),
-                    ),
-                },
-            )
-            if loaded is not None:
-                self._linearize, self._cost = jax.jit(loaded["linearize"]), jax.jit(loaded["cost"])
+            self._compiled = True
+            return
+        x, penalty = jnp.zeros(self.size), jnp.ones(2)
+        loaded = _kernel_cache.load_or_export(
+            self._key,
+            {
+                "linearize": (self._linearize, (x, x, jnp.zeros(4), penalty, self._buffers, self._no_masks)),
+                "cost": (
+                    self._cost,
+                    self._cost_arguments(x, x, np.zeros(LINE_SEARCH_TRIALS), 1, (1.0, 1.0), 0.0),
+                ),
+            },
+        )
+        if loaded is not None:
+            self._linearize, self._cost = jax.jit(loaded["linearize"]), jax.jit(loaded["cost"])
         self.linearize(np.zeros(self.size), (1.0, 1.0))
         self.cost(np.zeros(self.size), (1.0, 1.0))
         _kernel_cache.remember_compiled(self._key, (self._linearize, self._cost))
