@@ -58,9 +58,11 @@ def record_linearize(x, penalty):
     calls.append((1, np.array(x), penalty, 0.0, math.inf))
     return linearize(x, penalty)
 line_search = problem.line_search
-def record_line_search(x, step, bounds, penalty, near=0.0):
-    # As the cost evaluations of its trials, which any revision can replay.
-    result = line_search(x, step, bounds, penalty, near)
+def record_line_search(x, step, bounds, penalty, near=0.0, **options):
+    # As the cost evaluations of its trials, which any revision can replay
+    # (the linearization the solver queues behind it is recorded by
+    # record_linearize when the solver reads it).
+    result = line_search(x, step, bounds, penalty, near, **options)
     last = result[0] if result[0] >= 0 else len(bounds) - 1
     for k in range(last + 1):
         calls.append((0, np.asarray(x) + LINE_SEARCH_FRACTIONS[k] * np.asarray(step), penalty, near, float(bounds[k])))
