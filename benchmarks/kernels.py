@@ -21,6 +21,12 @@ changing speed blurs. This script:
    digests of the cost totals, of the objective parts the cost evaluations
    also return (only reported), and of the linearizations.
 
+The summary also gives the median over processes of each one's
+linearization time over its cost time. This machine's speed moves whole
+rounds by more than most changes, and for a change that leaves the cost
+kernel as it was, that ratio varies less than the times (docs/method.md,
+"Where a linearization's time goes, per family").
+
 Equal digests mean bitwise-equal results. Since the cost became the
 line-search kernel's single trial, cost totals and objective parts can
 differ from older revisions' in the last bit (the loop's kernel sums them
@@ -158,9 +164,13 @@ def main() -> None:
         print(f"{what} bitwise equal in every process: {equal and repeats_agree}")
     for name, rs in results.items():
         total = statistics.median(r["cost_s"] + r["linearize_s"] for r in rs)
+        # A change to the linearization alone leaves the cost kernel's time a
+        # yardstick of the process's speed: the ratio varies less than the times.
+        ratio = statistics.median(r["linearize_s"] / r["cost_s"] for r in rs)
         print(
             f"{name:>14s}: cost {statistics.median(r['cost_s'] for r in rs):.3f} s, "
-            f"linearization {statistics.median(r['linearize_s'] for r in rs):.3f} s, both {total:.3f} s (medians)"
+            f"linearization {statistics.median(r['linearize_s'] for r in rs):.3f} s, both {total:.3f} s, "
+            f"linearization / cost {ratio:.3f} (medians)"
         )
 
 
