@@ -36,6 +36,7 @@ not started yet.
 from __future__ import annotations
 
 import contextlib
+import importlib.util
 import os
 import warnings
 from collections.abc import Callable
@@ -58,6 +59,39 @@ def cache_dir() -> Path | None:
         return None if configured.lower() in ("", "off", "0", "none") else Path(configured).expanduser()
     base = os.environ.get("XDG_CACHE_HOME") or str(Path.home() / ".cache")
     return Path(base) / "dtamp" / "jax"
+
+
+def native_kernels() -> bool:
+    """Whether the cost kernels call dtamp's native collision kernels (:mod:`dtamp._native`).
+
+    Opt-in: ``DTAMP_NATIVE=on`` (or ``1``, ``true``, ``yes``), on the CPU
+    backend, with Numba installed (``pip install "dtamp[native]"``). They
+    make a steady cost evaluation faster but each process that builds a
+    problem with collisions pays about 0.6 s to import Numba and load them
+    (docs/method.md, "Native collision kernels"). Asked for without Numba,
+    a warning says so and the JAX code runs; on other backends the JAX code
+    runs silently. Either way the costs are the same.
+    """
+    if os.environ.get("DTAMP_NATIVE", "").strip().lower() not in ("on", "1", "true", "yes"):
+        return False
+    if jax.default_backend() != "cpu":
+        return False
+    if importlib.util.find_spec("numba") is None:
+        _warn_once(
+            "DTAMP_NATIVE is set but Numba is not installed (pip install 'dtamp[native]'): "
+            "the collision kernels run in JAX"
+        )
+        return False
+    return True
+
+
+_WARNED: set[str] = set()
+
+
+def _warn_once(message: str) -> None:
+    if message not in _WARNED:
+        _WARNED.add(message)
+        warnings.warn(message, RuntimeWarning, stacklevel=3)
 
 
 def xla_flags(current: str, jaxlib_version: str, opt_out: str | None = None) -> str:

@@ -32,7 +32,7 @@ from typing import Any
 
 import jax
 
-from dtamp._config import cache_dir
+from dtamp._config import cache_dir, native_kernels
 
 
 @lru_cache(maxsize=1)
@@ -47,8 +47,18 @@ def _source_digest() -> str:
 
 def digest(structure: str) -> str:
     """Cache key from a description of the problem's structure."""
-    text = "|".join([_source_digest(), jax.__version__, jax.default_backend(), structure])
+    # Whether the kernels call dtamp's native targets (``DTAMP_NATIVE``, Numba installed).
+    native = str(native_kernels())
+    text = "|".join([_source_digest(), jax.__version__, jax.default_backend(), native, structure])
     return hashlib.sha256(text.encode()).hexdigest()[:32]
+
+
+def _native_targets() -> list[str]:
+    if not native_kernels():
+        return []
+    from dtamp import _collision_native
+
+    return [*(_collision_native.target(kernel) for kernel in _collision_native.KERNELS), _collision_native.TABLE_TARGET]
 
 
 def _folder() -> Path | None:
@@ -78,7 +88,10 @@ def load_or_export(key: str | None, kernels: dict[str, tuple[Callable, tuple]]) 
         folder.mkdir(parents=True, exist_ok=True)
         out = {}
         for name, (function, args) in kernels.items():
-            exported = export.export(function)(*args)  # pyright: ignore[reportArgumentType]
+            # dtamp's own FFI targets (dtamp._native): registered in every process
+            # before its kernels run, so safe to serialize.
+            checks = [export.DisabledSafetyCheck.custom_call(t) for t in _native_targets()]
+            exported = export.export(function, disabled_checks=checks)(*args)  # pyright: ignore[reportArgumentType]
             _write_atomic(paths[name], exported.serialize())
             out[name] = exported.call
         return out

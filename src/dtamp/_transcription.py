@@ -71,12 +71,16 @@ class SharedTable:
         function: ``function(local, params) -> [D]`` for one row.
         indices: [S, L] variables gathered for each row.
         params: Pytree of arrays with leading dimension S.
+        batch_function: Optional ``batch_function(local [S, L], params) -> [S, D]``,
+            the same values as ``function`` over all rows at once (a native
+            kernel); ``jax.vmap(function)`` when None.
     """
 
     key: str
     function: Callable[[jax.Array, Any], jax.Array]
     indices: np.ndarray
     params: Any
+    batch_function: Callable[[jax.Array, Any], jax.Array] | None = None
 
 
 @dataclasses.dataclass(frozen=True, eq=False)
@@ -481,7 +485,7 @@ class Problem:
         order = list(tables)
         # Static: each table's function, and per family the tables it reads.
         self._tables = (
-            tuple(tables[k].function for k in order),
+            tuple(tables[k].batch_function or jax.vmap(tables[k].function) for k in order),
             tuple(tuple(order.index(t.key) for t, _ in f.shared) for f in self.families),
         )
         self._shared = (
@@ -1146,9 +1150,7 @@ def _cost_impl(spec, tables, stages, x, penalty, near, bound, data, shared):
         stage = order[position]
         members = [k for k in range(len(spec)) if stages[k] == stage]
         if values is None and any(reads[k] for k in members):
-            values = [
-                jax.vmap(fn)(take(x, idx), params) for fn, (idx, params) in zip(functions, table_data, strict=True)
-            ]
+            values = [fn(take(x, idx), params) for fn, (idx, params) in zip(functions, table_data, strict=True)]
         parts, masks = list(parts), dict(masks)
         for k in members:
             (_, kind, _, capacity, _, batch), (idx, params, weight) = spec[k], data[k]

@@ -66,7 +66,7 @@ import jax.numpy as jnp
 import jax.scipy.linalg
 import numpy as np
 
-from dtamp import _hermite
+from dtamp import _config, _hermite
 from dtamp._collision import (
     _dot,
     box_box_distance,
@@ -281,6 +281,47 @@ class _PairsBuilder:
         return sum(len(v) for v in self.items.values())
 
 
+def _native_kernels():
+    """:mod:`dtamp._collision_native`, imported (with Numba) only when native kernels are used."""
+    from dtamp import _collision_native
+
+    return _collision_native
+
+
+def _native_values(
+    kernel: str,
+    geometry: jax.Array,
+    gather: np.ndarray,
+    constants: jax.Array,
+    switched: np.ndarray,
+    factor: jax.Array | None,
+    threshold: float,
+) -> jax.Array:
+    """[I, rows] distances of one kernel's pairs in one native call (:mod:`dtamp._collision_native`).
+
+    The values of the JAX path of :meth:`_FamilySpec.batch_value`: the broad
+    phase of :func:`_culled_distances` for the kernels it culls (when it
+    would cull, and with the same pairs ignored), exact distances otherwise.
+    """
+    instances, count = geometry.shape[0], gather.shape[0]
+    # Capsule pairs are culled too: in one loop a bound costs a few operations, not a batch of them.
+    cull = kernel == "cc" or (kernel in _BOUNDS and int(np.ceil(NEAR_FRACTION * instances * count)) < instances * count)
+    ignore = factor is not None and bool(switched.any())
+    call = jax.ffi.ffi_call(
+        _native_kernels().target(kernel),
+        jax.ShapeDtypeStruct((instances, count * (2 if kernel == "cf" else 1)), geometry.dtype),
+        vmap_method="sequential",
+    )
+    return call(
+        geometry,
+        jnp.asarray(gather, dtype=jnp.int32),
+        jnp.asarray(constants, dtype=geometry.dtype),
+        jnp.asarray(switched if ignore else np.zeros(count, bool), dtype=jnp.int32),
+        factor if ignore and factor is not None else jnp.ones(instances, geometry.dtype),
+        jnp.array([threshold, float(cull)], dtype=geometry.dtype),
+    )
+
+
 def _pair_values(pairs: _Pairs, geometry: jax.Array) -> jax.Array:
     out = []
     for kernel, gather in pairs.gathers.items():
@@ -436,12 +477,16 @@ class _FamilySpec:
         # is about to) a switched row is 0 whatever the distance: those
         # pairs, the nearest ones, are left out of the broad phase's exact work.
         factor = jax.vmap(self.switch)(local) if self.switch_weights else None
+        native = _config.native_kernels()
         parts, row = [], 0
         for kernel, gather in self.pairs.gathers.items():
             constants = jnp.asarray(self.pairs.constants[kernel])
             first_row = row
             row += gather.shape[0] * (2 if kernel == "cf" else 1)
-            if kernel in _BOUNDS:  # one row per pair
+            if native:
+                switched = self.pairs.switched[first_row:row] if kernel != "cf" else np.zeros(gather.shape[0], bool)
+                values = _native_values(kernel, geometry, gather, constants, switched, factor, self.margin)
+            elif kernel in _BOUNDS:  # one row per pair
                 switched = self.pairs.switched[first_row:row]
                 ignored = None
                 if factor is not None and switched.any():
@@ -509,6 +554,9 @@ def build(ctx: TranscriptionContext) -> list[ResidualFamily]:
     if not settings.enabled:
         return []
     builder = _Builder(ctx)
+    if _config.native_kernels():
+        # Before any kernel runs: kernels loaded from dtamp's cache are not traced here.
+        _native_kernels().ensure_registered()
     families: list[ResidualFamily] = []
     for i in range(len(scene.robots)):
         if settings.self_collision:
@@ -662,8 +710,27 @@ class _Builder:
                 function=function,
                 indices=np.array(indices),
                 params={"s": np.array(s_values), "mount": np.array(mounts)},
+                batch_function=self._native_table(first) if _config.native_kernels() else None,
             )
         return self._tables[key]
+
+    def _native_table(self, i: int) -> Callable[[jax.Array, dict], jax.Array]:
+        """The robot table's rows in one native call (:data:`dtamp._collision_native.TABLE_TARGET`)."""
+        native = _native_kernels()
+        joints, capsules, boxes = native.robot_table_inputs(self.scene.robots[i].model, self.models[i])
+        width = 6 * capsules.shape[0] + 12 * boxes.shape[0]
+        settings = np.array([self.h], dtype=float)
+
+        def batch_function(local: jax.Array, p: dict) -> jax.Array:
+            call = jax.ffi.ffi_call(
+                native.TABLE_TARGET,
+                jax.ShapeDtypeStruct((local.shape[0], width), local.dtype),
+                vmap_method="sequential",
+            )
+            mounts = p["mount"].reshape(local.shape[0], 16)
+            return call(local, p["s"], mounts, joints, capsules, boxes, settings)
+
+        return batch_function
 
     # -- sources ---------------------------------------------------------
     def _robot_source(self, i: int, local_offset: int, offset: int, param: str = "mount") -> _Source:
@@ -691,7 +758,9 @@ class _Builder:
         g1 = s1.capsule_index(p1[1]) if p1[0] == "capsule" else s1.box_index(p1[1])
         g2 = s2.capsule_index(p2[1]) if p2[0] == "capsule" else s2.box_index(p2[1])
         if p1[0] == "capsule" and p2[0] == "capsule":
-            out.add("cc", np.concatenate([g1, g2]), c1 + c2, switched)
+            # Radii, then half lengths (rigid, so the same in the world): the native broad phase's bound.
+            lengths = [self._capsule_half_length(s1, p1), self._capsule_half_length(s2, p2)]
+            out.add("cc", np.concatenate([g1, g2]), c1 + c2 + lengths, switched)
         elif p1[0] == "capsule":
             out.add("cb", np.concatenate([g1, g2]), c1 + c2, switched)
         elif p2[0] == "capsule":
@@ -706,6 +775,10 @@ class _Builder:
             out.add("cf", s.capsule_index(p[1]), [*c, self.floor])
         else:
             out.add("bf", s.box_index(p[1]), [*c, self.floor])
+
+    def _capsule_half_length(self, s: _Source, p: Prim) -> float:
+        cm = self.models[s.index]
+        return 0.5 * float(np.linalg.norm(cm.capsule_b[p[1]] - cm.capsule_a[p[1]]))
 
     def _primitive_constants(self, s: _Source, p: Prim) -> list[float]:
         if s.kind == "robot":
