@@ -67,7 +67,7 @@ def native_kernels() -> bool:
     Opt-in: ``DTAMP_NATIVE=on`` (or ``1``, ``true``, ``yes``), on the CPU
     backend, with Numba installed (``pip install "dtamp[native]"``). They
     make a steady cost evaluation faster but each process that builds a
-    problem with collisions pays about 0.6 s to import Numba and load them
+    problem with collisions pays 0.2-0.7 s to import Numba and load them
     (docs/method.md, "Native collision kernels"). Asked for without Numba,
     a warning says so and the JAX code runs; on other backends the JAX code
     runs silently. Either way the costs are the same.
