@@ -8,19 +8,29 @@ candidates of a capsule-box distance are hundreds of small operations per
 family, run at about a microsecond each; here one call does them all. Their
 derivatives (the linearization) stay in JAX.
 
-Each target ``dtamp_pair_values_<kernel>`` takes
+The target ``dtamp_pair_values`` takes
 
 0. ``geometry`` [I, G]: the family's world geometry per sample time;
 1. ``gather`` [P, k] int32: each pair's geometry values;
 2. ``constants`` [P, c]: radii, half extents, floor heights;
 3. ``switched`` [P] int32: the pair is a hand's, switched off with ``factor``;
 4. ``factor`` [I]: the hand switch per sample time;
-5. ``settings`` [2]: the threshold (the family's margin) and 1 to cull;
+5. ``settings`` [3]: the threshold (the family's margin), 1 to cull, and
+   the kernel's index in :data:`KERNELS`;
 
 and returns the distances [I, P] ([I, 2P] for capsule-floor pairs, both
 ends of each). When culling (:func:`dtamp.terms.collision._culled_distances`),
 a pair whose switch is 0 gets the threshold, a pair whose bound clears the
 threshold by 1e-6 gets the bound, and only the others are computed exactly.
+Capsule pairs are always culled, by the distance of the axes' midpoints
+less both half lengths (``constants`` has them after the radii) and radii;
+the JAX path computes them all exactly, a difference only in rows that are
+satisfied either way.
+
+The target ``dtamp_robot_geometry`` computes a robot model's world
+geometry at many sample times (:func:`_table_loop`, inputs from
+:func:`robot_table_inputs`), the table every collision family of that
+model reads.
 """
 
 from __future__ import annotations
@@ -34,19 +44,19 @@ from numba import cfunc, njit, types
 from dtamp import _native
 from dtamp._native import float64_matrix, float64_vector, int32_matrix, int32_vector, not_executing
 
-__all__ = ["KERNELS", "TABLE_TARGET", "ensure_registered", "robot_table_inputs", "target"]
+__all__ = ["KERNELS", "PAIR_TARGET", "TABLE_TARGET", "TARGETS", "ensure_registered", "robot_table_inputs"]
 
-#: Kernels with a native loop (all of :data:`dtamp.terms.collision._KERNELS`).
+#: Kernels with a native loop (all of :data:`dtamp.terms.collision._KERNELS`), in the order
+#: of their index in ``settings[2]``.
 KERNELS = ("cc", "cb", "bb", "cf", "bf")
 
 
+#: The FFI target of one kernel's pair distances (the kernel in ``settings[2]``).
+PAIR_TARGET = "dtamp_pair_values"
 #: The FFI target of a robot model's world geometry at many sample times.
 TABLE_TARGET = "dtamp_robot_geometry"
-
-
-def target(kernel: str) -> str:
-    """The FFI target name of a kernel's distances."""
-    return f"dtamp_pair_values_{kernel}"
+#: Both targets, which the exported kernels may call.
+TARGETS = (PAIR_TARGET, TABLE_TARGET)
 
 
 def robot_table_inputs(model, fitted) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -80,8 +90,7 @@ def robot_table_inputs(model, fitted) -> tuple[np.ndarray, np.ndarray, np.ndarra
 @functools.lru_cache(maxsize=1)
 def ensure_registered() -> None:
     """Compile (or load from Numba's cache) and register every kernel's handler, once per process."""
-    for kernel in KERNELS:
-        _native.register(target(kernel), _HANDLERS[kernel])
+    _native.register(PAIR_TARGET, _pair_handler)
     _native.register(TABLE_TARGET, _table_handler)
 
 
@@ -472,52 +481,24 @@ def _table_handler(frame):
     return 0
 
 
-@cfunc(_SIGNATURE, cache=True)
-def _cc_handler(frame):
-    if not_executing(frame):
-        return 0
-    _cc_loop(
-        float64_matrix(frame, 0, False),
-        int32_matrix(frame, 1),
-        float64_matrix(frame, 2, False),
-        float64_vector(frame, 5, False),
-        float64_matrix(frame, 0, True),
-    )
-    return 0
+@njit(cache=True)
+def _pair_loop(geometry, gather, constants, switched, factor, settings, out):
+    kind = int(settings[2])  # the kernel's index in KERNELS
+    if kind == 0:
+        _cc_loop(geometry, gather, constants, settings, out)
+    elif kind == 1 or kind == 2:
+        _culled_loop(kind == 2, geometry, gather, constants, switched, factor, settings, out)
+    elif kind == 3:
+        _cf_loop(geometry, gather, constants, out)
+    else:
+        _bf_loop(geometry, gather, constants, out)
 
 
 @cfunc(_SIGNATURE, cache=True)
-def _cf_handler(frame):
+def _pair_handler(frame):
     if not_executing(frame):
         return 0
-    _cf_loop(
-        float64_matrix(frame, 0, False),
-        int32_matrix(frame, 1),
-        float64_matrix(frame, 2, False),
-        float64_matrix(frame, 0, True),
-    )
-    return 0
-
-
-@cfunc(_SIGNATURE, cache=True)
-def _bf_handler(frame):
-    if not_executing(frame):
-        return 0
-    _bf_loop(
-        float64_matrix(frame, 0, False),
-        int32_matrix(frame, 1),
-        float64_matrix(frame, 2, False),
-        float64_matrix(frame, 0, True),
-    )
-    return 0
-
-
-@cfunc(_SIGNATURE, cache=True)
-def _cb_handler(frame):
-    if not_executing(frame):
-        return 0
-    _culled_loop(
-        False,
+    _pair_loop(
         float64_matrix(frame, 0, False),
         int32_matrix(frame, 1),
         float64_matrix(frame, 2, False),
@@ -527,23 +508,3 @@ def _cb_handler(frame):
         float64_matrix(frame, 0, True),
     )
     return 0
-
-
-@cfunc(_SIGNATURE, cache=True)
-def _bb_handler(frame):
-    if not_executing(frame):
-        return 0
-    _culled_loop(
-        True,
-        float64_matrix(frame, 0, False),
-        int32_matrix(frame, 1),
-        float64_matrix(frame, 2, False),
-        int32_vector(frame, 3),
-        float64_vector(frame, 4, False),
-        float64_vector(frame, 5, False),
-        float64_matrix(frame, 0, True),
-    )
-    return 0
-
-
-_HANDLERS = {"cc": _cc_handler, "cb": _cb_handler, "bb": _bb_handler, "cf": _cf_handler, "bf": _bf_handler}

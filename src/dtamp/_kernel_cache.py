@@ -58,7 +58,7 @@ def _native_targets() -> list[str]:
         return []
     from dtamp import _collision_native
 
-    return [*(_collision_native.target(kernel) for kernel in _collision_native.KERNELS), _collision_native.TABLE_TARGET]
+    return list(_collision_native.TARGETS)
 
 
 def _folder() -> Path | None:

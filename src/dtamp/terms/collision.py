@@ -307,8 +307,9 @@ def _native_values(
     # Capsule pairs are culled too: in one loop a bound costs a few operations, not a batch of them.
     cull = kernel == "cc" or (kernel in _BOUNDS and int(np.ceil(NEAR_FRACTION * instances * count)) < instances * count)
     ignore = factor is not None and bool(switched.any())
+    native = _native_kernels()
     call = jax.ffi.ffi_call(
-        _native_kernels().target(kernel),
+        native.PAIR_TARGET,
         jax.ShapeDtypeStruct((instances, count * (2 if kernel == "cf" else 1)), geometry.dtype),
         vmap_method="sequential",
     )
@@ -318,7 +319,7 @@ def _native_values(
         jnp.asarray(constants, dtype=geometry.dtype),
         jnp.asarray(switched if ignore else np.zeros(count, bool), dtype=jnp.int32),
         factor if ignore and factor is not None else jnp.ones(instances, geometry.dtype),
-        jnp.array([threshold, float(cull)], dtype=geometry.dtype),
+        jnp.array([threshold, float(cull), float(native.KERNELS.index(kernel))], dtype=geometry.dtype),
     )
 
 
