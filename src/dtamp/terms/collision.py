@@ -423,6 +423,8 @@ class _FamilySpec:
         self.builder, self.sources, self.pairs = builder, sources, pairs
         self.margin, self.switch_weights = margin, switch_weights
         self.geometry_size = sum(s.size for s in sources)
+        # Decided when the problem is built, as the kernels' cache key is (DTAMP_NATIVE).
+        self.native = _config.native_kernels()
 
     def source_value(self, source: _Source, local: jax.Array, p: dict) -> tuple[jax.Array, jax.Array]:
         """The source's configuration (joints or pose) at the sample, and d(it)/d(its 4 node rows)."""
@@ -478,13 +480,12 @@ class _FamilySpec:
         # is about to) a switched row is 0 whatever the distance: those
         # pairs, the nearest ones, are left out of the broad phase's exact work.
         factor = jax.vmap(self.switch)(local) if self.switch_weights else None
-        native = _config.native_kernels()
         parts, row = [], 0
         for kernel, gather in self.pairs.gathers.items():
             constants = jnp.asarray(self.pairs.constants[kernel])
             first_row = row
             row += gather.shape[0] * (2 if kernel == "cf" else 1)
-            if native:
+            if self.native:
                 switched = self.pairs.switched[first_row:row] if kernel != "cf" else np.zeros(gather.shape[0], bool)
                 values = _native_values(kernel, geometry, gather, constants, switched, factor, self.margin)
             elif kernel in _BOUNDS:  # one row per pair
