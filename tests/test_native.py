@@ -165,3 +165,152 @@ def test_native_kernels_are_opt_in(monkeypatch):
     monkeypatch.setattr(_config, "_WARNED", set())
     with pytest.warns(RuntimeWarning, match="Numba is not installed"):
         assert not _config.native_kernels()
+
+
+def _jax_pair_gradients(kernel: str, geometry: np.ndarray, constants: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Values [N] and gradients [N, k] of one kernel's pairs as the JAX linearization computes them."""
+    if kernel == "cc":
+        value, grad = collision_terms._cc_gradient(jnp.asarray(geometry).T, jnp.asarray(constants).T)
+        return np.asarray(value)[:, 0], np.asarray(grad)[:, 0]
+    fn = collision_terms._KERNELS[kernel]
+    differentiate = collision_terms._PAIR_GRADIENT_MODE.get(kernel, jax.jacrev)
+    grad = jax.jit(jax.vmap(differentiate(lambda v, c: jnp.atleast_1d(fn(v, c)))))(geometry, constants)
+    return np.asarray(jax.vmap(fn)(geometry, constants)).reshape(-1), np.asarray(grad)[:, 0]
+
+
+def _rigid_tangents(geometry: np.ndarray) -> np.ndarray:
+    """[N, 24, 12] derivatives of two boxes' (R1, c1, R2, c2) along rotations [w]_x R and translations of each."""
+    out = np.zeros((geometry.shape[0], 24, 12))
+    for box, base in ((0, 0), (1, 12)):
+        rotation = geometry[:, base : base + 9].reshape(-1, 3, 3)
+        for axis in range(3):
+            skew = np.cross(np.eye(3)[axis], np.eye(3))  # rows: e_axis x e_i, so skew.T = [e_axis]_x
+            out[:, base : base + 9, 6 * box + axis] = (skew.T @ rotation).reshape(-1, 9)
+            out[:, base + 9 + axis, 6 * box + 3 + axis] = 1.0
+    return out
+
+
+@pytest.mark.parametrize("kernel", ["cc", "cb", "bb", "bf"])
+def test_native_pair_gradients_equal_the_jax_gradients(kernel):
+    """The closed-form gradients of the native linearization, near contact and in penetration.
+
+    (Capsule-floor rows are a coordinate of the geometry: the family test covers them.)
+    """
+    from dtamp import _collision_native_jacobian as native
+
+    rng = np.random.default_rng(5)
+    geometry, constants = _pairs(kernel, rng, 1, 400)
+    geometry = geometry[0]
+    if kernel == "cc":
+        constants = constants[:, :2]
+    values, reference = _jax_pair_gradients(kernel, geometry, constants)
+    if kernel == "bb":
+        # A face axis is orthogonal to its box's other axes, a cross axis to both of
+        # its edges: |axis . column| sits on its kink, where the gradient over raw
+        # matrix entries depends on rounding. Rigid motions keep these products at
+        # zero, so compare derivatives along them (the only ones the chain reads).
+        reference = np.einsum("pk,pkd->pd", reference, _rigid_tangents(geometry))
+    gradient_of = {
+        "cc": native._cc_gradient,
+        "cb": native._cb_gradient,
+        "bb": native._bb_gradient,
+        "bf": native._bf_gradient,
+    }[kernel]
+    out = np.empty(24)
+    checked = 0
+    for v, c, value, grad in zip(geometry, constants, values, reference, strict=True):
+        got = gradient_of(np.ascontiguousarray(v), np.ascontiguousarray(c), out)
+        assert got == pytest.approx(value, abs=1e-13)
+        if value < THRESHOLD:
+            got_grad = out[: geometry.shape[1]]
+            if kernel == "bb":
+                got_grad = got_grad @ _rigid_tangents(v[None])[0]
+            np.testing.assert_allclose(got_grad, grad, rtol=0, atol=1e-10)
+            checked += 1
+    # Pairs in penetration and near contact, not only far ones.
+    assert checked > 40
+    assert (values < -0.01).sum() > 10
+
+
+def test_native_object_geometry_jacobian_equals_autodiff():
+    """Rodrigues' formula and its derivative, on both sides of the small-angle branch."""
+    from dtamp import _collision_native_jacobian as native
+    from dtamp._rotations import rotvec_to_matrix
+
+    def geometry(pose):
+        return jnp.concatenate([rotvec_to_matrix(pose[3:]).reshape(-1), pose[:3]])
+
+    rng = np.random.default_rng(2)
+    poses = rng.normal(size=(30, 6))
+    poses[:10, 3:] *= 1e-5  # below dtamp._rotations' small angle
+    for pose in poses:
+        out, jac = np.empty(12), np.empty((12, 6))
+        native._object_geometry(pose, out, 0, jac)
+        np.testing.assert_allclose(out, geometry(jnp.asarray(pose)), rtol=0, atol=1e-14)
+        np.testing.assert_allclose(jac, jax.jacfwd(geometry)(jnp.asarray(pose)), rtol=0, atol=1e-12)
+
+
+def test_native_linearization_equals_the_jax_linearization(monkeypatch):
+    """Every wall.yaml collision family at points with many rows violated.
+
+    Rows below zero: the values and Jacobians of ``linearize`` (the hand's
+    switched rows with their switch's derivative included); the others: a
+    value >= 0 and a zero Jacobian row. Every kernel but box-floor has
+    violated rows here (no robot box of wall.yaml is paired with the floor:
+    the Kinova's platform stands on it).
+    """
+    monkeypatch.setenv("DTAMP_NATIVE", "on")
+    scene = dtamp.load_scene(REPO / "scenes" / "paper" / "wall.yaml")
+    problem = dtamp.build_problem(scene)
+    rng = np.random.default_rng(0)
+    start = initial_guess(problem)
+    points = [start + scale * rng.normal(size=start.shape) for scale in (0.3, 0.6, 1.0)]
+    # Weights between 1/4 and 1/2, where the hand's switch is between 0 and 1.
+    points.append(np.where(rng.uniform(size=start.shape) < 0.5, 0.4, points[0]))
+    covered: dict[int, int] = {}
+    switched_rows = 0
+    families = [(f, data) for f, data in zip(problem.families, problem._data, strict=True) if f.batch_linearize]
+    assert len(families) == len([f for f in problem.families if f.active_fraction])
+    for family, (idx, params, _) in families:
+        spec = family.linearize.__self__  # type: ignore[union-attr]
+        *_, pairs, _, rows = spec.native_linearization_inputs()
+        kernel_of_row = np.zeros(rows, dtype=int)
+        for kernel, row in pairs[:, :2]:
+            kernel_of_row[row : row + (2 if kernel == 3 else 1)] = kernel
+        reference, native = jax.jit(jax.vmap(family.linearize)), jax.jit(family.batch_linearize)
+        for x in points:
+            local = jnp.asarray(x)[idx]
+            value, jac = (np.asarray(a) for a in reference(local, params))
+            got_value, got_jac = (np.asarray(a) for a in native(local, params))
+            violated = value < 0
+            np.testing.assert_array_equal(got_value < 0, violated)
+            assert np.all(got_value[~violated] >= 0)
+            assert np.all(got_jac[~violated] == 0)
+            np.testing.assert_allclose(got_value[violated], value[violated], rtol=0, atol=1e-13)
+            np.testing.assert_allclose(got_jac[violated], jac[violated], rtol=0, atol=1e-11)
+            for kernel in np.unique(kernel_of_row):
+                covered[kernel] = covered.get(kernel, 0) + int(violated[:, kernel_of_row == kernel].sum())
+            if spec.switch_weights:
+                switched_rows += int(violated[:, spec.pairs.switched].sum())
+    assert all(covered.get(k, 0) > 0 for k in range(4)), covered
+    assert switched_rows > 0
+
+
+def test_native_kernels_find_the_wall_plan(monkeypatch, tmp_path):
+    """V-A with the native kernels (cost and linearization): the UR5 hands the block to the Kinova, check passes."""
+    from dtamp.check import check_result
+
+    monkeypatch.setenv("DTAMP_NATIVE", "on")
+    scene = dtamp.load_scene(REPO / "scenes" / "paper" / "wall.yaml")
+    problem = dtamp.build_problem(scene)
+    assert all(f.batch_linearize is not None for f in problem.families if f.active_fraction)
+    result = dtamp.solve(scene, problem=problem)
+    assert result.converged
+    kinds = [(e.type, e.robot or e.source, e.target) for e in result.events]
+    assert kinds[0][:2] == ("pick", "ur5")
+    assert [(e.source, e.target) for e in result.events if e.type == "handover"] == [("ur5", "kinova")]
+    assert kinds[-1][:2] == ("place", "kinova")
+    result.save(tmp_path)
+    report = check_result(tmp_path)
+    assert report.ok, report.describe()
+    assert report.worst["collision"] <= 5e-3

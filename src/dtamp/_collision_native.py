@@ -44,7 +44,15 @@ from numba import cfunc, njit, types
 from dtamp import _native
 from dtamp._native import float64_matrix, float64_vector, int32_matrix, int32_vector, not_executing
 
-__all__ = ["KERNELS", "PAIR_TARGET", "TABLE_TARGET", "TARGETS", "ensure_registered", "robot_table_inputs"]
+__all__ = [
+    "KERNELS",
+    "LINEARIZATION_TARGET",
+    "PAIR_TARGET",
+    "TABLE_TARGET",
+    "TARGETS",
+    "ensure_registered",
+    "robot_table_inputs",
+]
 
 #: Kernels with a native loop (all of :data:`dtamp.terms.collision._KERNELS`), in the order
 #: of their index in ``settings[2]``.
@@ -55,8 +63,11 @@ KERNELS = ("cc", "cb", "bb", "cf", "bf")
 PAIR_TARGET = "dtamp_pair_values"
 #: The FFI target of a robot model's world geometry at many sample times.
 TABLE_TARGET = "dtamp_robot_geometry"
-#: Both targets, which the exported kernels may call.
-TARGETS = (PAIR_TARGET, TABLE_TARGET)
+#: The FFI target of a family's values and Jacobians on a chunk of sample times
+#: (:mod:`dtamp._collision_native_jacobian`).
+LINEARIZATION_TARGET = "dtamp_family_linearization"
+#: Every target, which the exported kernels may call.
+TARGETS = (PAIR_TARGET, TABLE_TARGET, LINEARIZATION_TARGET)
 
 
 def robot_table_inputs(model, fitted) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -90,8 +101,11 @@ def robot_table_inputs(model, fitted) -> tuple[np.ndarray, np.ndarray, np.ndarra
 @functools.lru_cache(maxsize=1)
 def ensure_registered() -> None:
     """Compile (or load from Numba's cache) and register every kernel's handler, once per process."""
+    from dtamp import _collision_native_jacobian
+
     _native.register(PAIR_TARGET, _pair_handler)
     _native.register(TABLE_TARGET, _table_handler)
+    _native.register(LINEARIZATION_TARGET, _collision_native_jacobian.linearization_handler)
 
 
 _TINY = 1e-12
@@ -389,6 +403,69 @@ def _matmul3(a, b, out):
 
 
 @njit(cache=True)
+def hermite_weights(s, h):
+    """Hermite value weights of a segment's rows [a, va, b, vb] at ``s`` (dtamp._hermite.node_weights)."""
+    s2 = s * s
+    s3 = s2 * s
+    return 2 * s3 - 3 * s2 + 1, (s3 - 2 * s2 + s) * h, -2 * s3 + 3 * s2, (s3 - s2) * h
+
+
+@njit(cache=True)
+def forward(q, mount, joints, rot, pos, axes, origins, step, turn, tmp):
+    """Body frames ``rot`` [n + 1, 3, 3], ``pos`` [n + 1, 3] of a chain at joints ``q`` (``RobotModel._chain``),
+    and every joint's world axis and origin ([n, 3] each). ``mount``: 4x4 row-major;
+    ``joints`` as in :func:`_table_loop`; ``step``, ``turn``, ``tmp``: 3x3 scratch."""
+    for i in range(3):
+        for j in range(3):
+            rot[0, i, j] = mount[4 * i + j]
+        pos[0, i] = mount[4 * i + 3]
+    for k in range(joints.shape[0]):
+        o = joints[k]
+        for i in range(3):
+            pos[k + 1, i] = pos[k, i] + (rot[k, i, 0] * o[3] + rot[k, i, 1] * o[7] + rot[k, i, 2] * o[11])
+        if o[20] != 0.0:
+            tmp[:, :] = rot[k]
+        else:
+            for i in range(3):
+                for j in range(3):
+                    step[i, j] = o[4 * i + j]
+            _matmul3(rot[k], step, tmp)
+        for i in range(3):
+            axes[k, i] = tmp[i, 0] * o[17] + tmp[i, 1] * o[18] + tmp[i, 2] * o[19]
+            origins[k, i] = pos[k + 1, i]
+        if o[16] != 0.0:  # prismatic: slide along the world axis
+            for i in range(3):
+                pos[k + 1, i] += (tmp[i, 0] * o[17] + tmp[i, 1] * o[18] + tmp[i, 2] * o[19]) * q[k]
+            rot[k + 1] = tmp
+        else:  # rot @ (I + sin q K + (1 - cos q) K^2)
+            sin, cos1 = math.sin(q[k]), 1.0 - math.cos(q[k])
+            for i in range(3):
+                for j in range(3):
+                    turn[i, j] = (1.0 if i == j else 0.0) + sin * o[21 + 3 * i + j] + cos1 * o[30 + 3 * i + j]
+            _matmul3(tmp, turn, rot[k + 1])
+
+
+@njit(cache=True)
+def primitives(rot, pos, capsules, boxes, g):
+    """A robot's flat world geometry ``g`` (``_Builder.robot_geometry``) from its body frames."""
+    count_c, count_b = capsules.shape[0], boxes.shape[0]
+    for c in range(count_c):
+        body = int(capsules[c, 0])
+        for i in range(3):
+            r0, r1, r2 = rot[body, i, 0], rot[body, i, 1], rot[body, i, 2]
+            g[3 * c + i] = r0 * capsules[c, 1] + r1 * capsules[c, 2] + r2 * capsules[c, 3] + pos[body, i]
+            g[3 * (count_c + c) + i] = r0 * capsules[c, 4] + r1 * capsules[c, 5] + r2 * capsules[c, 6] + pos[body, i]
+    base = 6 * count_c
+    for b in range(count_b):
+        body = int(boxes[b, 0])
+        for i in range(3):
+            r0, r1, r2 = rot[body, i, 0], rot[body, i, 1], rot[body, i, 2]
+            for j in range(3):
+                g[base + 9 * b + 3 * i + j] = r0 * boxes[b, 1 + j] + r1 * boxes[b, 4 + j] + r2 * boxes[b, 7 + j]
+            g[base + 9 * count_b + 3 * b + i] = r0 * boxes[b, 10] + r1 * boxes[b, 11] + r2 * boxes[b, 12] + pos[body, i]
+
+
+@njit(cache=True)
 def _table_loop(local, s_values, mounts, joints, capsules, boxes, settings, out):
     """World geometry of one robot model at each row's sample time (``_Builder.robot_geometry``).
 
@@ -400,65 +477,18 @@ def _table_loop(local, s_values, mounts, joints, capsules, boxes, settings, out)
     rotation (row-major), centre. ``settings``: the segment duration.
     """
     h, dof = settings[0], joints.shape[0]
-    count_c, count_b = capsules.shape[0], boxes.shape[0]
     q = np.empty(dof)
     rot = np.empty((dof + 1, 3, 3))
     pos = np.empty((dof + 1, 3))
     step, turn, tmp = np.empty((3, 3)), np.empty((3, 3)), np.empty((3, 3))
+    axes, origins = np.empty((dof, 3)), np.empty((dof, 3))
     for row in range(local.shape[0]):
-        s = s_values[row]
-        s2 = s * s
-        s3 = s2 * s
-        # Hermite value weights of [a, va, b, vb] (dtamp._hermite.node_weights).
-        w0, w1 = 2 * s3 - 3 * s2 + 1, (s3 - 2 * s2 + s) * h
-        w2, w3 = -2 * s3 + 3 * s2, (s3 - s2) * h
+        w0, w1, w2, w3 = hermite_weights(s_values[row], h)
         for j in range(dof):
             q[j] = w0 * local[row, j] + w1 * local[row, dof + j] + w2 * local[row, 2 * dof + j]
             q[j] += w3 * local[row, 3 * dof + j]
-        for i in range(3):
-            for j in range(3):
-                rot[0, i, j] = mounts[row, 4 * i + j]
-            pos[0, i] = mounts[row, 4 * i + 3]
-        for k in range(dof):
-            o = joints[k]
-            for i in range(3):
-                pos[k + 1, i] = pos[k, i] + (rot[k, i, 0] * o[3] + rot[k, i, 1] * o[7] + rot[k, i, 2] * o[11])
-            if o[20] != 0.0:
-                tmp[:, :] = rot[k]
-            else:
-                for i in range(3):
-                    for j in range(3):
-                        step[i, j] = o[4 * i + j]
-                _matmul3(rot[k], step, tmp)
-            if o[16] != 0.0:  # prismatic: slide along the world axis
-                for i in range(3):
-                    pos[k + 1, i] += (tmp[i, 0] * o[17] + tmp[i, 1] * o[18] + tmp[i, 2] * o[19]) * q[k]
-                rot[k + 1] = tmp
-            else:  # rot @ (I + sin q K + (1 - cos q) K^2)
-                sin, cos1 = math.sin(q[k]), 1.0 - math.cos(q[k])
-                for i in range(3):
-                    for j in range(3):
-                        turn[i, j] = (1.0 if i == j else 0.0) + sin * o[21 + 3 * i + j] + cos1 * o[30 + 3 * i + j]
-                _matmul3(tmp, turn, rot[k + 1])
-        g = out[row]
-        for c in range(count_c):
-            body = int(capsules[c, 0])
-            for i in range(3):
-                r0, r1, r2 = rot[body, i, 0], rot[body, i, 1], rot[body, i, 2]
-                g[3 * c + i] = r0 * capsules[c, 1] + r1 * capsules[c, 2] + r2 * capsules[c, 3] + pos[body, i]
-                g[3 * (count_c + c) + i] = (
-                    r0 * capsules[c, 4] + r1 * capsules[c, 5] + r2 * capsules[c, 6] + pos[body, i]
-                )
-        base = 6 * count_c
-        for b in range(count_b):
-            body = int(boxes[b, 0])
-            for i in range(3):
-                r0, r1, r2 = rot[body, i, 0], rot[body, i, 1], rot[body, i, 2]
-                for j in range(3):
-                    g[base + 9 * b + 3 * i + j] = r0 * boxes[b, 1 + j] + r1 * boxes[b, 4 + j] + r2 * boxes[b, 7 + j]
-                g[base + 9 * count_b + 3 * b + i] = (
-                    r0 * boxes[b, 10] + r1 * boxes[b, 11] + r2 * boxes[b, 12] + pos[body, i]
-                )
+        forward(q, mounts[row], joints, rot, pos, axes, origins, step, turn, tmp)
+        primitives(rot, pos, capsules, boxes, out[row])
 
 
 _SIGNATURE = types.int64(types.int64)

@@ -126,6 +126,13 @@ class ResidualFamily:
     #: since a satisfied inequality contributes nothing to the cubic penalty,
     #: its gradient or J^T J.
     active_fraction: float | None = None
+    #: Optional ``batch_linearize(locals [C, L], params) -> (values [C, m],
+    #: jacobians [C, m, L])`` for the active-set linearization in place of
+    #: ``vmap(linearize)``: equal to it on every row below zero, and on the
+    #: others any value >= 0 with any finite Jacobian row (the cubic penalty
+    #: reads neither), so that a family can skip the rows it can bound away
+    #: from contact. The step model's near rows keep ``linearize``.
+    batch_linearize: Callable[[jax.Array, Any], tuple[jax.Array, jax.Array]] | None = None
     #: An inequality family whose rows near their bound enter the solver's
     #: step model as cubic penalties (``solver.step_model: collision_cubic``).
     near_model: bool = False
@@ -520,6 +527,7 @@ class Problem:
                 _active_capacity(f),
                 run,
                 f.batch_residual or jax.vmap(f.residual),
+                f.batch_linearize,
             )
             for f, run in zip(self.families, self._runs, strict=True)
         )
@@ -917,13 +925,19 @@ def take(array: jax.Array, indices: jax.Array) -> jax.Array:
 
 
 def _family_terms(residual, kind, weight, mode, x, penalty, idx, params):
-    """Values, scaled residuals and their Jacobian for one family."""
+    """Values, scaled residuals and their Jacobian for one family.
+
+    ``mode``: ``"fwd"`` or ``"rev"`` (autodiff of ``residual``), a
+    ``linearize`` callable (vmapped), or ``("batch", batch_linearize)``.
+    """
 
     def with_aux(local, p):
         value = residual(local, p)
         return value, value
 
-    if callable(mode):
+    if isinstance(mode, tuple):
+        value, jac = mode[1](take(x, idx), params)
+    elif callable(mode):
         value, jac = jax.vmap(mode)(take(x, idx), params)  # pyright: ignore[reportGeneralTypeIssues]
     else:
         differentiate = jax.jacfwd if mode == "fwd" else jax.jacrev
@@ -1084,7 +1098,7 @@ def _linearize_impl(spec, keeps, x, penalty, data, scatter, violated, size, nnz)
     hess = jnp.zeros(nnz + 1)
     raw = []
     masks = _family_masks(violated, spec, data)
-    for (residual, kind, mode, capacity, run, _), keep, (idx, params, weight), (run_idx, target) in zip(
+    for (residual, kind, mode, capacity, run, _, batch), keep, (idx, params, weight), (run_idx, target) in zip(
         spec, keeps, data, scatter, strict=True
     ):
         if capacity:
@@ -1092,7 +1106,7 @@ def _linearize_impl(spec, keeps, x, penalty, data, scatter, violated, size, nnz)
                 residual,
                 kind,
                 weight,
-                mode,
+                mode if batch is None else ("batch", batch),
                 capacity,
                 run,
                 next(masks),
@@ -1137,7 +1151,7 @@ def _cost_impl(spec, tables, stages, x, penalty, near, bound, data, shared):
     functions, reads = tables
     table_data, family_rows = shared
     order = sorted(set(stages))
-    instances = sum(idx.shape[0] for (_, _, _, capacity, _, _), (idx, _, _) in zip(spec, data, strict=True) if capacity)
+    instances = sum(idx.shape[0] for (_, _, _, capacity, *_), (idx, _, _) in zip(spec, data, strict=True) if capacity)
 
     def ordered_sum(parts):
         total = jnp.zeros(())
@@ -1153,7 +1167,7 @@ def _cost_impl(spec, tables, stages, x, penalty, near, bound, data, shared):
             values = [fn(take(x, idx), params) for fn, (idx, params) in zip(functions, table_data, strict=True)]
         parts, masks = list(parts), dict(masks)
         for k in members:
-            (_, kind, _, capacity, _, batch), (idx, params, weight) = spec[k], data[k]
+            (_, kind, _, capacity, _, batch, _), (idx, params, weight) = spec[k], data[k]
             if reads[k]:
                 assert values is not None  # computed above for the first stage that reads them
                 rows = family_rows[k]
@@ -1258,7 +1272,7 @@ def _family_cost(kind, weight, penalty, value):
 def _family_masks(flat, spec, data):
     """Per active-set family, in order, its part of the concatenated instance mask ``flat``."""
     parts, offset = [], 0
-    for (_, _, _, capacity, _, _), (idx, _, _) in zip(spec, data, strict=True):
+    for (_, _, _, capacity, *_), (idx, _, _) in zip(spec, data, strict=True):
         if capacity:
             parts.append(flat[offset : offset + idx.shape[0]])
             offset += idx.shape[0]
@@ -1300,7 +1314,7 @@ def _near_impl(spec, modelled, x, data, close):
     """
     out = []
     masks = _family_masks(close, spec, data)
-    for (residual, _, mode, active, _, _), (idx, params, _), take in zip(spec, data, modelled, strict=True):
+    for (residual, _, mode, active, *_), (idx, params, _), take in zip(spec, data, modelled, strict=True):
         mask = next(masks) if active else None
         if not take:
             continue

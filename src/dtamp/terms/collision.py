@@ -425,6 +425,7 @@ class _FamilySpec:
         self.geometry_size = sum(s.size for s in sources)
         # Decided when the problem is built, as the kernels' cache key is (DTAMP_NATIVE).
         self.native = _config.native_kernels()
+        self._native_inputs: tuple | None = None
 
     def source_value(self, source: _Source, local: jax.Array, p: dict) -> tuple[jax.Array, jax.Array]:
         """The source's configuration (joints or pose) at the sample, and d(it)/d(its 4 node rows)."""
@@ -504,6 +505,75 @@ class _FamilySpec:
         if factor is None:
             return d
         return jnp.where(self.pairs.switched[None, :], factor[:, None] * d, d)
+
+    def native_linearization_inputs(self) -> tuple:
+        """The constant arguments of :data:`dtamp._collision_native.LINEARIZATION_TARGET` for this family."""
+        native = _native_kernels()
+        robots = [s for s in self.sources if s.kind == "robot"]
+        robot_args = []
+        for k in range(2):
+            if k < len(robots):
+                i = robots[k].index
+                robot_args += native.robot_table_inputs(self.builder.scene.robots[i].model, self.builder.models[i])
+            else:
+                robot_args += [np.zeros((1, 39)), np.zeros((1, 7)), np.zeros((1, 13))]
+        kinds = {"object": 2, "obstacles": 3}
+        table = [
+            [robots.index(s) if s.kind == "robot" else kinds[s.kind], *s.local, s.offset, s.capsules, s.boxes]
+            for s in self.sources
+        ]
+        gathers, constants, pairs, row = [], [], [], 0
+        for kernel, gather in self.pairs.gathers.items():
+            index = native.KERNELS.index(kernel)
+            for p, indices in enumerate(gather):
+                gathers.append(np.pad(indices, (0, 24 - indices.shape[0])))
+                values = self.pairs.constants[kernel][p]
+                constants.append(np.pad(values, (0, 6 - values.shape[0])))
+                pairs.append([index, row, int(self.pairs.switched[row])])
+                row += 2 if kernel == "cf" else 1
+        return (
+            np.array(table, dtype=np.int32),
+            *robot_args,
+            np.array(gathers, dtype=np.int32),
+            np.array(constants, dtype=float),
+            np.array(pairs, dtype=np.int32),
+            np.array([self.builder.h, self.margin, float(self.switch_weights)]),
+            row,
+        )
+
+    def batch_linearize(self, local: jax.Array, p: dict) -> tuple[jax.Array, jax.Array]:
+        """Values [C, R] and Jacobians [C, R, L] of a chunk of instances in one native call.
+
+        Equal to :meth:`linearize` on every row below zero; elsewhere a value
+        >= 0 (a bound, for the pairs it clears) and a zero Jacobian row
+        (:mod:`dtamp._collision_native_jacobian`). For the active-set
+        linearization only (``ResidualFamily.batch_linearize``).
+        """
+        if self._native_inputs is None:
+            self._native_inputs = self.native_linearization_inputs()
+        *constant, rows = self._native_inputs
+        instances = local.shape[0]
+        robots = [s for s in self.sources if s.kind == "robot"]
+        mounts = [p[s.param].reshape(instances, 16) for s in robots]
+        mounts += [jnp.zeros((instances, 16), local.dtype)] * (2 - len(mounts))
+        fixed = [
+            jax.vmap(functools.partial(self._one_geometry, source))(local, p)
+            if source.kind == "obstacles"
+            else jnp.zeros((instances, source.size), local.dtype)
+            for source in self.sources
+        ]
+        call = jax.ffi.ffi_call(
+            _native_kernels().LINEARIZATION_TARGET,
+            (
+                jax.ShapeDtypeStruct((instances, rows), local.dtype),
+                jax.ShapeDtypeStruct((instances, rows, local.shape[1]), local.dtype),
+            ),
+            vmap_method="sequential",
+        )
+        values, jacobians = call(
+            local, p["s"], jnp.concatenate(mounts, axis=1), jnp.concatenate(fixed, axis=1), *constant
+        )
+        return values, jacobians
 
     def value(self, local: jax.Array, p: dict) -> jax.Array:
         d = _pair_values(self.pairs, self.geometry(local, p)) - self.margin
@@ -839,6 +909,7 @@ class _Builder:
                 # The broad phase and the batched kernels (a resting object
                 # touches its surface: nothing to cull, and its rows are few).
                 batch_residual=spec.batch_value if active_set else None,
+                batch_linearize=spec.batch_linearize if active_set and spec.native else None,
                 # Object-object and object-environment rows are cheap, and a
                 # resting object touches its surface: no active set for them.
                 active_fraction=ACTIVE_FRACTION if active_set else None,

@@ -1,0 +1,586 @@
+"""Native (Numba) linearization of a collision family's violated rows.
+
+The active-set linearization (:func:`dtamp._transcription._active_set_terms`)
+needs, for a chunk of sample times, each row's value and, for the rows below
+zero, its Jacobian with respect to the instance's gathered variables. In
+JAX that is :meth:`dtamp.terms.collision._FamilySpec.linearize` under
+``vmap``: hundreds of small XLA operations per family (forward kinematics and
+its Jacobian, every pair's gradient, the chain through the Hermite weights).
+Here one call does it for the whole chunk, with the same formulas:
+
+* the sources' world geometry and its Jacobian over their configurations:
+  robots by forward kinematics (:func:`dtamp._collision_native.forward`),
+  columns ``a_k x (p - o_k)`` (revolute) or ``a_k`` (prismatic) for points,
+  ``[a_k]_x R`` for box rotations; objects by Rodrigues' formula and its
+  derivative (the Taylor branch of :func:`dtamp._rotations.rotvec_to_matrix`
+  below its small angle); obstacles constant;
+* each pair's gradient with respect to the geometry values it reads, in
+  closed form: capsule pairs by the envelope theorem (as
+  :func:`dtamp.terms.collision._cc_gradient`), capsule-box through the
+  selected candidate ``t*`` of the 43 and its own derivative (as forward
+  mode through :func:`dtamp._collision.capsule_box_distance`), box-box by
+  the softmax of the separating axes' gaps and the derivatives of the
+  (normalized cross-product) axes, the half-space pairs trivially;
+* the chain to the node rows with the Hermite weights, and the hand switch
+  ``prod S(w_m)`` with its derivative.
+
+Rows are culled as in the cost kernels (:mod:`dtamp._collision_native`):
+a pair whose lower bound clears the margin gets that bound and a zero
+Jacobian row, a hand's pair whose switch is 0 gets 0; only the rows below
+zero get a Jacobian. That is what the cubic penalty reads: a row at or
+above zero adds nothing to the cost, its gradient or ``J^T J``
+(``ResidualFamily.batch_linearize``).
+
+The target ``dtamp_family_linearization`` takes
+
+0. ``local`` [C, L]: the gathered variables of the chunk's instances;
+1. ``s`` [C]: their sample times in the segment;
+2. ``mounts`` [C, 32]: the mount (4x4 row-major) of the family's first and
+   second robot;
+3. ``fixed`` [C, G]: the geometry of the constant sources (obstacles), any
+   values elsewhere;
+4. ``sources`` [S, 6] int32: kind (0 the first robot, 1 the second, 2 an
+   object, 3 constant), first and last gathered variable, offset in G,
+   capsules, boxes;
+5-7. the first robot's ``joints``, ``capsules`` and ``boxes``
+   (:func:`dtamp._collision_native.robot_table_inputs`); 8-10. the second's;
+11. ``gather`` [P, 24] int32 and 12. ``constants`` [P, 6], padded;
+13. ``pairs`` [P, 3] int32: kernel index in ``KERNELS``, first row, 1 if
+    switched;
+14. ``settings`` [3]: segment duration, margin, number of switch weights
+    (the last gathered variables);
+
+and returns the values [C, R] and the Jacobians [C, R, L].
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+from numba import cfunc, njit
+
+from dtamp._collision_native import (
+    _SIGNATURE,
+    _TINY,
+    LINEARIZATION_TARGET,
+    _bb,
+    _bb_bound,
+    _bf,
+    _box_local,
+    _cb,
+    _cb_bound,
+    _cc,
+    _clip01,
+    _matmul3,
+    _safe_div,
+    forward,
+    hermite_weights,
+    primitives,
+)
+from dtamp._native import float64_matrix, float64_tensor3, float64_vector, int32_matrix, not_executing
+
+__all__ = ["LINEARIZATION_TARGET", "linearization_handler"]
+
+_EPS = 1e-18
+#: dtamp._rotations' small-angle threshold on the squared angle (its Taylor branch below).
+_SMALL_ANGLE_SQ = 1e-8
+#: dtamp.terms.collision.HAND_CONTACT_WEIGHT
+_HAND_CONTACT_WEIGHT = 0.25
+
+
+# -- pair gradients ----------------------------------------------------
+
+
+@njit(cache=True)
+def _cc_gradient(v, c, g):
+    """Capsule-capsule distance and its gradient over v = a1, b1, a2, b2 (dtamp.terms.collision._cc_gradient)."""
+    d10, d11, d12 = v[3] - v[0], v[4] - v[1], v[5] - v[2]
+    d20, d21, d22 = v[9] - v[6], v[10] - v[7], v[11] - v[8]
+    r0, r1, r2 = v[0] - v[6], v[1] - v[7], v[2] - v[8]
+    a = d10 * d10 + d11 * d11 + d12 * d12
+    e = d20 * d20 + d21 * d21 + d22 * d22
+    f = d20 * r0 + d21 * r1 + d22 * r2
+    cc = d10 * r0 + d11 * r1 + d12 * r2
+    b = d10 * d20 + d11 * d21 + d12 * d22
+    denom = a * e - b * b
+    safe_a, safe_e = max(a, _TINY), max(e, _TINY)
+    s = _clip01((b * f - cc * e) / max(denom, _TINY)) if denom > _TINY * max(a * e, _TINY) else 0.0
+    t = (b * s + f) / safe_e
+    if t < 0.0:
+        s = _clip01(-cc / safe_a)
+    elif t > 1.0:
+        s = _clip01((b - cc) / safe_a)
+    t = _clip01(t)
+    point1, point2 = a <= _TINY, e <= _TINY
+    if point1:
+        s = 0.0
+    elif point2:
+        s = _clip01(-cc / safe_a)
+    if point2:
+        t = 0.0
+    elif point1:
+        t = _clip01(f / safe_e)
+    gap = (v[0] + s * d10 - v[6] - t * d20, v[1] + s * d11 - v[7] - t * d21, v[2] + s * d12 - v[8] - t * d22)
+    length = math.sqrt(gap[0] * gap[0] + gap[1] * gap[1] + gap[2] * gap[2] + _EPS)
+    for i in range(3):
+        n = gap[i] / length
+        g[i], g[3 + i], g[6 + i], g[9 + i] = (1.0 - s) * n, s * n, -(1.0 - t) * n, -t * n
+    return length - c[0] - c[1]
+
+
+@njit(cache=True)
+def _box_gradient(l0, l1, l2, h0, h1, h2, out):
+    """Gradient of the point-box distance over the point's box coordinates (JAX's conventions)."""
+    q = (abs(l0) - h0, abs(l1) - h1, abs(l2) - h2)
+    local = (l0, l1, l2)
+    m0, m1, m2 = max(q[0], 0.0), max(q[1], 0.0), max(q[2], 0.0)
+    outside = math.sqrt(m0 * m0 + m1 * m1 + m2 * m2 + _EPS)
+    for i in range(3):
+        out[i] = np.sign(local[i]) * max(q[i], 0.0) / outside if q[i] > 0.0 else 0.0
+    top = max(max(q[0], q[1]), q[2])
+    if top < 0.0:
+        ties = 0
+        for i in range(3):
+            if q[i] == top:
+                ties += 1
+        for i in range(3):
+            if q[i] == top:
+                out[i] += np.sign(local[i]) / ties
+
+
+@njit(cache=True)
+def _cb_gradient(v, c, g):
+    """Capsule-box distance and its gradient over v = a, b, R (row-major), centre (18 values).
+
+    The first best of the 43 candidates of :func:`dtamp._collision_native._cb`,
+    differentiated through its closed form (zero for the ends and for a
+    clipped candidate).
+    """
+    value = _cb(v, c)
+    h = (c[1], c[2], c[3])
+    o = _box_local(v, 6, v[0], v[1], v[2], v[15], v[16], v[17])
+    d = _box_local(v, 6, v[3], v[4], v[5], v[0], v[1], v[2])
+    # The selected candidate, again, with its derivatives over o and d.
+    best, best_t, best_go, best_gd = np.inf, 0.0, np.zeros(3), np.zeros(3)
+    go, gd = np.zeros(3), np.zeros(3)
+    for k in range(43):
+        go[:], gd[:] = 0.0, 0.0
+        if k < 2:
+            raw = float(k)
+        elif k < 11:
+            i, which = (k - 2) // 3, (k - 2) % 3
+            offset = -h[i] if which == 0 else (h[i] if which == 1 else 0.0)
+            raw = _safe_div(offset - o[i], d[i])
+            if abs(d[i]) > _TINY:
+                go[i], gd[i] = -1.0 / d[i], -raw / d[i]
+        elif k < 23:
+            pair, m = (k - 11) // 4, (k - 11) % 4
+            i, j = (0, 0, 1)[pair], (1, 2, 2)[pair]
+            si, sj = (-1.0, -1.0, 1.0, 1.0)[m], (-1.0, 1.0, -1.0, 1.0)[m]
+            den = si * d[i] - sj * d[j]
+            raw = _safe_div(h[i] - h[j] - si * o[i] + sj * o[j], den)
+            if abs(den) > _TINY:
+                go[i], go[j], gd[i], gd[j] = -si / den, sj / den, -raw * si / den, raw * sj / den
+        elif k < 35:
+            pair, m = (k - 23) // 4, (k - 23) % 4
+            i, j = (0, 0, 1)[pair], (1, 2, 2)[pair]
+            si, sj = (-1.0, -1.0, 1.0, 1.0)[m], (-1.0, 1.0, -1.0, 1.0)[m]
+            den = d[i] * d[i] + d[j] * d[j]
+            raw = _safe_div(si * h[i] * d[i] + sj * h[j] * d[j] - o[i] * d[i] - o[j] * d[j], den)
+            if abs(den) > _TINY:
+                go[i], go[j] = -d[i] / den, -d[j] / den
+                gd[i] = (si * h[i] - o[i]) / den - 2.0 * raw * d[i] / den
+                gd[j] = (sj * h[j] - o[j]) / den - 2.0 * raw * d[j] / den
+        else:
+            m = k - 35
+            signs = (-1.0 if m < 4 else 1.0, -1.0 if m % 4 < 2 else 1.0, -1.0 if m % 2 == 0 else 1.0)
+            den = d[0] * d[0] + d[1] * d[1] + d[2] * d[2]
+            num = signs[0] * (h[0] * d[0]) + signs[1] * (h[1] * d[1]) + signs[2] * (h[2] * d[2])
+            raw = _safe_div(num - (o[0] * d[0] + o[1] * d[1] + o[2] * d[2]), den)
+            if abs(den) > _TINY:
+                for i in range(3):
+                    go[i] = -d[i] / den
+                    gd[i] = (signs[i] * h[i] - o[i]) / den - 2.0 * raw * d[i] / den
+        t = _clip01(raw)
+        q0, q1, q2 = o[0] + t * d[0], o[1] + t * d[1], o[2] + t * d[2]
+        m0, m1, m2 = max(abs(q0) - h[0], 0.0), max(abs(q1) - h[1], 0.0), max(abs(q2) - h[2], 0.0)
+        candidate = math.sqrt(m0 * m0 + m1 * m1 + m2 * m2 + _EPS) + min(
+            max(max(abs(q0) - h[0], abs(q1) - h[1]), abs(q2) - h[2]), 0.0
+        )
+        if candidate < best:
+            best, best_t = candidate, t
+            inside = 0.0 < raw < 1.0
+            for i in range(3):
+                best_go[i], best_gd[i] = (go[i], gd[i]) if inside else (0.0, 0.0)
+    t = best_t
+    p = (v[0] + t * (v[3] - v[0]), v[1] + t * (v[4] - v[1]), v[2] + t * (v[5] - v[2]))
+    local = _box_local(v, 6, p[0], p[1], p[2], v[15], v[16], v[17])
+    gl = np.empty(3)
+    _box_gradient(local[0], local[1], local[2], h[0], h[1], h[2], gl)
+    # value = f(local(p(t))): local = R^T (p - c), p = a + t (b - a); t = t(o, d).
+    dt = gl[0] * d[0] + gl[1] * d[1] + gl[2] * d[2]
+    for i in range(18):
+        g[i] = 0.0
+    for i in range(3):
+        gp = v[6 + 3 * i] * gl[0] + v[7 + 3 * i] * gl[1] + v[8 + 3 * i] * gl[2]
+        go_i = dt * (v[6 + 3 * i] * best_go[0] + v[7 + 3 * i] * best_go[1] + v[8 + 3 * i] * best_go[2])
+        gd_i = dt * (v[6 + 3 * i] * best_gd[0] + v[7 + 3 * i] * best_gd[1] + v[8 + 3 * i] * best_gd[2])
+        g[i] = (1.0 - t) * gp + go_i - gd_i
+        g[3 + i] = t * gp + gd_i
+        g[15 + i] = -gp - go_i
+        for j in range(3):
+            g[6 + 3 * i + j] = (
+                gl[j] * (p[i] - v[15 + i]) + dt * best_go[j] * (v[i] - v[15 + i]) + dt * best_gd[j] * (v[3 + i] - v[i])
+            )
+    return value
+
+
+@njit(cache=True)
+def _bb_gradient(v, c, g):
+    """Box-box distance and its gradient over v = R1 (row-major), centre 1, R2, centre 2 (24 values)."""
+    value = _bb(v, c)
+    tau = 5e-4  # dtamp._collision.BOX_SMOOTHING
+    axes = np.empty((15, 3))
+    norms = np.ones(15)
+    usable = np.ones(15, dtype=np.bool_)
+    for k in range(3):
+        for m in range(3):
+            axes[k, m] = v[3 * m + k]
+            axes[3 + k, m] = v[12 + 3 * m + k]
+    for i in range(3):
+        for j in range(3):
+            u0, u1, u2 = v[i], v[3 + i], v[6 + i]
+            w0, w1, w2 = v[12 + j], v[15 + j], v[18 + j]
+            x0, x1, x2 = u1 * w2 - u2 * w1, u2 * w0 - u0 * w2, u0 * w1 - u1 * w0
+            norm = math.sqrt(x0 * x0 + x1 * x1 + x2 * x2 + _EPS)
+            usable[6 + 3 * i + j] = norm > 1e-6
+            scale = max(norm, 1e-6)
+            norms[6 + 3 * i + j] = scale
+            axes[6 + 3 * i + j, 0], axes[6 + 3 * i + j, 1], axes[6 + 3 * i + j, 2] = x0 / scale, x1 / scale, x2 / scale
+    off = (v[21] - v[9], v[22] - v[10], v[23] - v[11])
+    gaps = np.empty(15)
+    for k in range(15):
+        a0, a1, a2 = axes[k, 0], axes[k, 1], axes[k, 2]
+        support = 0.0
+        for m in range(3):
+            support += abs(a0 * v[m] + a1 * v[3 + m] + a2 * v[6 + m]) * c[m]
+            support += abs(a0 * v[12 + m] + a1 * v[15 + m] + a2 * v[18 + m]) * c[3 + m]
+        gaps[k] = abs(a0 * off[0] + a1 * off[1] + a2 * off[2]) - support if usable[k] else -1e3
+    top = -np.inf
+    for k in range(15):
+        top = max(top, gaps[k] / tau)
+    total = 0.0
+    for k in range(15):
+        total += math.exp(gaps[k] / tau - top)
+    for i in range(24):
+        g[i] = 0.0
+    ga = np.empty(3)
+    for k in range(15):
+        if not usable[k]:
+            continue
+        weight = math.exp(gaps[k] / tau - top) / total
+        a = axes[k]
+        sign = np.sign(a[0] * off[0] + a[1] * off[1] + a[2] * off[2])
+        for i in range(3):
+            ga[i] = sign * off[i]
+            g[21 + i] += weight * sign * a[i]
+            g[9 + i] -= weight * sign * a[i]
+        for box, base in ((0, 0), (1, 12)):
+            for m in range(3):
+                col0, col1, col2 = v[base + m], v[base + 3 + m], v[base + 6 + m]
+                sm = np.sign(a[0] * col0 + a[1] * col1 + a[2] * col2) * c[3 * box + m]
+                ga[0] -= sm * col0
+                ga[1] -= sm * col1
+                ga[2] -= sm * col2
+                for i in range(3):
+                    g[base + 3 * i + m] -= weight * sm * a[i]
+        if k < 6:  # a face normal: column k % 3 of R1 or R2
+            base, col = (0, k) if k < 3 else (12, k - 3)
+            for i in range(3):
+                g[base + 3 * i + col] += weight * ga[i]
+        else:  # a normalized cross product x / |x| of u = R1[:, i], w = R2[:, j]
+            ci, cj = (k - 6) // 3, (k - 6) % 3
+            n = norms[k]
+            x = (a[0] * n, a[1] * n, a[2] * n)
+            xg = (x[0] * ga[0] + x[1] * ga[1] + x[2] * ga[2]) / (n * n * n)
+            gx = (weight * (ga[0] / n - x[0] * xg), weight * (ga[1] / n - x[1] * xg), weight * (ga[2] / n - x[2] * xg))
+            u = (v[ci], v[3 + ci], v[6 + ci])
+            w = (v[12 + cj], v[15 + cj], v[18 + cj])
+            # d(u x w) = du x w + u x dw: du gets w x gx, dw gets gx x u.
+            g[ci] += w[1] * gx[2] - w[2] * gx[1]
+            g[3 + ci] += w[2] * gx[0] - w[0] * gx[2]
+            g[6 + ci] += w[0] * gx[1] - w[1] * gx[0]
+            g[12 + cj] += gx[1] * u[2] - gx[2] * u[1]
+            g[15 + cj] += gx[2] * u[0] - gx[0] * u[2]
+            g[18 + cj] += gx[0] * u[1] - gx[1] * u[0]
+    return value
+
+
+@njit(cache=True)
+def _bf_gradient(v, c, g):
+    """Box-floor distance and its gradient over v = R (row-major), centre (12 values)."""
+    for k in range(12):
+        g[k] = 0.0
+    g[11] = 1.0
+    for m in range(3):
+        g[6 + m] = -c[m] * np.sign(v[6 + m])
+    return _bf(v, c)
+
+
+# -- sources -------------------------------------------------------------
+
+
+@njit(cache=True)
+def _robot_jacobian(rot, pos, axes, origins, joints, capsules, boxes, geometry, offset, jac):
+    """Columns of a robot's world geometry over its joints (``_Builder.robot_geometry_jacobian``)."""
+    count_c, count_b = capsules.shape[0], boxes.shape[0]
+    dof = joints.shape[0]
+
+    def point(row, body):
+        for k in range(dof):
+            for i in range(3):
+                jac[row + i, k] = 0.0
+            if k >= body:
+                continue
+            a = axes[k]
+            if joints[k, 16] != 0.0:
+                for i in range(3):
+                    jac[row + i, k] = a[i]
+            else:
+                r0 = geometry[row] - origins[k, 0]
+                r1 = geometry[row + 1] - origins[k, 1]
+                r2 = geometry[row + 2] - origins[k, 2]
+                jac[row, k] = a[1] * r2 - a[2] * r1
+                jac[row + 1, k] = a[2] * r0 - a[0] * r2
+                jac[row + 2, k] = a[0] * r1 - a[1] * r0
+
+    for c in range(count_c):
+        body = int(capsules[c, 0])
+        point(offset + 3 * c, body)
+        point(offset + 3 * (count_c + c), body)
+    base = offset + 6 * count_c
+    for b in range(count_b):
+        body = int(boxes[b, 0])
+        row = base + 9 * b
+        for k in range(dof):
+            revolute = k < body and joints[k, 16] == 0.0
+            a = axes[k]
+            for j in range(3):
+                r0, r1, r2 = geometry[row + j], geometry[row + 3 + j], geometry[row + 6 + j]
+                jac[row + j, k] = a[1] * r2 - a[2] * r1 if revolute else 0.0
+                jac[row + 3 + j, k] = a[2] * r0 - a[0] * r2 if revolute else 0.0
+                jac[row + 6 + j, k] = a[0] * r1 - a[1] * r0 if revolute else 0.0
+        point(base + 9 * count_b + 3 * b, body)
+
+
+@njit(cache=True)
+def _object_geometry(pose, geometry, offset, jac):
+    """An object's box rotation (Rodrigues) and centre from its pose, and their Jacobian over the pose."""
+    r = (pose[3], pose[4], pose[5])
+    angle_sq = r[0] * r[0] + r[1] * r[1] + r[2] * r[2]
+    if angle_sq < _SMALL_ANGLE_SQ:
+        sin_over, cos_over = 1.0 - angle_sq / 6.0, 0.5 - angle_sq / 24.0
+        d_sin, d_cos = -1.0 / 6.0, -1.0 / 24.0  # over angle_sq
+    else:
+        angle = math.sqrt(angle_sq)
+        sin, cos = math.sin(angle), math.cos(angle)
+        sin_over, cos_over = sin / angle, (1.0 - cos) / angle_sq
+        d_sin = (angle * cos - sin) / (2.0 * angle_sq * angle)
+        d_cos = sin / (2.0 * angle_sq * angle) - (1.0 - cos) / (angle_sq * angle_sq)
+    k = np.array([[0.0, -r[2], r[1]], [r[2], 0.0, -r[0]], [-r[1], r[0], 0.0]])
+    kk = np.empty((3, 3))
+    _matmul3(k, k, kk)
+    for i in range(3):
+        for j in range(3):
+            geometry[offset + 3 * i + j] = (1.0 if i == j else 0.0) + sin_over * k[i, j] + cos_over * kk[i, j]
+        geometry[offset + 9 + i] = pose[i]
+    for row in range(12):
+        for col in range(6):
+            jac[offset + row, col] = 0.0
+    for i in range(3):
+        jac[offset + 9 + i, i] = 1.0
+    dk, dkk, kdk = np.zeros((3, 3)), np.empty((3, 3)), np.empty((3, 3))
+    for m in range(3):
+        dk[:, :] = 0.0
+        # d K / d r_m
+        if m == 0:
+            dk[1, 2], dk[2, 1] = -1.0, 1.0
+        elif m == 1:
+            dk[0, 2], dk[2, 0] = 1.0, -1.0
+        else:
+            dk[0, 1], dk[1, 0] = -1.0, 1.0
+        _matmul3(dk, k, dkk)
+        _matmul3(k, dk, kdk)
+        dkk += kdk
+        for i in range(3):
+            for j in range(3):
+                jac[offset + 3 * i + j, 3 + m] = (
+                    2.0 * r[m] * (d_sin * k[i, j] + d_cos * kk[i, j]) + sin_over * dk[i, j] + cos_over * dkk[i, j]
+                )
+
+
+# -- the family loop -----------------------------------------------------
+
+
+@njit(cache=True)
+def _hand_switch(w):
+    """dtamp.terms.collision.hand_switch and its derivative."""
+    u = (0.5 - w) / (0.5 - _HAND_CONTACT_WEIGHT)
+    if u <= 0.0:
+        return 0.0, 0.0
+    if u >= 1.0:
+        return 1.0, 0.0
+    return u * u * (3.0 - 2.0 * u), -(6.0 * u - 6.0 * u * u) / (0.5 - _HAND_CONTACT_WEIGHT)
+
+
+@njit(cache=True)
+def _linearization_loop(
+    local, s_values, mounts, fixed, sources, joints_a, capsules_a, boxes_a, joints_b, capsules_b, boxes_b,
+    gather, constants, pairs, settings, values, jacobian,
+):  # fmt: skip
+    h, margin, switch_weights = settings[0], settings[1], int(settings[2])
+    instances, width = local.shape
+    size = fixed.shape[1]
+    dims = np.zeros(sources.shape[0], dtype=np.int64)
+    owner = np.zeros(size, dtype=np.int64)
+    for n in range(sources.shape[0]):
+        kind, lo, hi, offset = sources[n, 0], sources[n, 1], sources[n, 2], sources[n, 3]
+        dims[n] = (hi - lo) // 4
+        end = offset + 6 * sources[n, 4] + 12 * sources[n, 5]
+        for i in range(offset, end):
+            owner[i] = n
+    depth = max(1, dims.max())
+    geometry = np.empty(size)
+    geometry_jac = np.zeros((size, depth))
+    config = np.empty(depth)
+    frames = max(joints_a.shape[0], joints_b.shape[0]) + 1
+    rot, pos = np.empty((frames, 3, 3)), np.empty((frames, 3))
+    axes, origins = np.empty((frames, 3)), np.empty((frames, 3))
+    step, turn, tmp = np.empty((3, 3)), np.empty((3, 3)), np.empty((3, 3))
+    v, grad = np.empty(24), np.empty(24)
+    d_config = np.zeros((sources.shape[0], depth))
+    for c in range(instances):
+        w = hermite_weights(s_values[c], h)
+        geometry[:] = fixed[c]
+        for n in range(sources.shape[0]):
+            kind, lo, dim, offset = sources[n, 0], sources[n, 1], dims[n], sources[n, 3]
+            if kind == 3:
+                continue
+            for j in range(dim):
+                config[j] = w[0] * local[c, lo + j] + w[1] * local[c, lo + dim + j] + w[2] * local[c, lo + 2 * dim + j]
+                config[j] += w[3] * local[c, lo + 3 * dim + j]
+            if kind == 2:
+                _object_geometry(config, geometry, offset, geometry_jac)
+                continue
+            joints, capsules, boxes = (joints_a, capsules_a, boxes_a) if kind == 0 else (joints_b, capsules_b, boxes_b)
+            forward(config, mounts[c, 16 * kind : 16 * kind + 16], joints, rot, pos, axes, origins, step, turn, tmp)
+            primitives(rot, pos, capsules, boxes, geometry[offset:])
+            _robot_jacobian(rot, pos, axes, origins, joints, capsules, boxes, geometry, offset, geometry_jac)
+        factor, factor_grad = 1.0, np.zeros(max(1, switch_weights))
+        if switch_weights:
+            for m in range(switch_weights):
+                factor_grad[m] = 1.0
+            for m in range(switch_weights):
+                value, slope = _hand_switch(local[c, width - switch_weights + m])
+                factor *= value
+                for n in range(switch_weights):
+                    factor_grad[n] *= slope if n == m else value
+        jacobian[c, :, :] = 0.0
+        for p in range(pairs.shape[0]):
+            kernel, row, switched = pairs[p, 0], pairs[p, 1], pairs[p, 2] != 0
+            con = constants[p]
+            count = 12 if kernel == 0 else (18 if kernel == 1 else (24 if kernel == 2 else (6 if kernel == 3 else 12)))
+            if switched and factor == 0.0:
+                values[c, row] = 0.0
+                continue
+            for k in range(count):
+                v[k] = geometry[gather[p, k]]
+            scale = factor if switched else 1.0
+            if kernel == 3:  # capsule-floor: both ends, two rows
+                for end in range(2):
+                    d = v[2 + 3 * end] - con[1] - con[0] - margin
+                    values[c, row + end] = d
+                    if d < 0.0:
+                        grad[:] = 0.0
+                        grad[2 + 3 * end] = 1.0
+                        _chain(c, row + end, grad, count, gather[p], owner, sources, dims, w, geometry_jac, d_config,
+                               jacobian)  # fmt: skip
+                continue
+            if kernel == 1 and _cb_bound(v, con) > margin + 1e-6:
+                values[c, row] = scale * (_cb_bound(v, con) - margin)
+                continue
+            if kernel == 2 and _bb_bound(v, con) > margin + 1e-6:
+                values[c, row] = scale * (_bb_bound(v, con) - margin)
+                continue
+            if kernel == 0:
+                d = _cc(v, con) - margin
+            elif kernel == 1:
+                d = _cb(v, con) - margin
+            elif kernel == 2:
+                d = _bb(v, con) - margin
+            else:
+                d = _bf(v, con) - margin
+            values[c, row] = scale * d
+            if not scale * d < 0.0:
+                continue
+            if kernel == 0:
+                _cc_gradient(v, con, grad)
+            elif kernel == 1:
+                _cb_gradient(v, con, grad)
+            elif kernel == 2:
+                _bb_gradient(v, con, grad)
+            else:
+                _bf_gradient(v, con, grad)
+            for k in range(count):
+                grad[k] *= scale
+            _chain(c, row, grad, count, gather[p], owner, sources, dims, w, geometry_jac, d_config, jacobian)
+            if switched:
+                for m in range(switch_weights):
+                    jacobian[c, row, width - switch_weights + m] += d * factor_grad[m]
+
+
+@njit(cache=True)
+def _chain(c, row, grad, count, gathered, owner, sources, dims, w, geometry_jac, d_config, jacobian):
+    """A row's Jacobian over the node rows: the pair gradient x geometry Jacobian x Hermite weights."""
+    d_config[:, :] = 0.0
+    for k in range(count):
+        g = gathered[k]
+        n = owner[g]
+        if sources[n, 0] == 3 or grad[k] == 0.0:
+            continue
+        for j in range(dims[n]):
+            d_config[n, j] += grad[k] * geometry_jac[g, j]
+    for n in range(sources.shape[0]):
+        if sources[n, 0] == 3:
+            continue
+        lo, dim = sources[n, 1], dims[n]
+        for node in range(4):
+            for j in range(dim):
+                jacobian[c, row, lo + node * dim + j] += w[node] * d_config[n, j]
+
+
+@cfunc(_SIGNATURE, cache=True)
+def linearization_handler(frame):
+    if not_executing(frame):
+        return 0
+    _linearization_loop(
+        float64_matrix(frame, 0, False),
+        float64_vector(frame, 1, False),
+        float64_matrix(frame, 2, False),
+        float64_matrix(frame, 3, False),
+        int32_matrix(frame, 4),
+        float64_matrix(frame, 5, False),
+        float64_matrix(frame, 6, False),
+        float64_matrix(frame, 7, False),
+        float64_matrix(frame, 8, False),
+        float64_matrix(frame, 9, False),
+        float64_matrix(frame, 10, False),
+        int32_matrix(frame, 11),
+        float64_matrix(frame, 12, False),
+        int32_matrix(frame, 13),
+        float64_vector(frame, 14, False),
+        float64_matrix(frame, 0, True),
+        float64_tensor3(frame, 1, True),
+    )
+    return 0
