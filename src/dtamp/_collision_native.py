@@ -6,7 +6,7 @@ loop over every sample time x pair of a family, called from the cost kernels
 through XLA's FFI (:mod:`dtamp._native`). In XLA the broad phase and the 43
 candidates of a capsule-box distance are hundreds of small operations per
 family, run at about a microsecond each; here one call does them all. Their
-derivatives (the linearization) stay in JAX.
+derivatives, for the linearization, are in :mod:`dtamp._collision_native_jacobian`.
 
 The target ``dtamp_pair_values`` takes
 
@@ -327,6 +327,25 @@ def _gather(geometry, i, gather, p, v):
 
 
 @njit(cache=True)
+def cc_bound(v, c, threshold):
+    """The capsules' distance bound where it clears ``threshold`` by 1e-6, else -inf.
+
+    The distance of the axes' midpoints less both half lengths (``c`` after
+    the radii) and the radii.
+    """
+    m0 = 0.5 * (v[0] + v[3]) - 0.5 * (v[6] + v[9])
+    m1 = 0.5 * (v[1] + v[4]) - 0.5 * (v[7] + v[10])
+    m2 = 0.5 * (v[2] + v[5]) - 0.5 * (v[8] + v[11])
+    reach = threshold + 1e-6 + c[0] + c[1] + c[2] + c[3]
+    squared = m0 * m0 + m1 * m1 + m2 * m2
+    if squared > reach * reach:
+        lower = math.sqrt(squared) - c[2] - c[3] - c[0] - c[1]
+        if lower > threshold + 1e-6:
+            return lower
+    return -np.inf
+
+
+@njit(cache=True)
 def _cc_loop(geometry, gather, constants, settings, out):
     """Capsule pairs; culled by the distance of the axes' midpoints less both half lengths.
 
@@ -338,18 +357,8 @@ def _cc_loop(geometry, gather, constants, settings, out):
         for p in range(gather.shape[0]):
             _gather(geometry, i, gather, p, v)
             c = constants[p]
-            if cull:
-                m0 = 0.5 * (v[0] + v[3]) - 0.5 * (v[6] + v[9])
-                m1 = 0.5 * (v[1] + v[4]) - 0.5 * (v[7] + v[10])
-                m2 = 0.5 * (v[2] + v[5]) - 0.5 * (v[8] + v[11])
-                reach = threshold + 1e-6 + c[0] + c[1] + c[2] + c[3]
-                squared = m0 * m0 + m1 * m1 + m2 * m2
-                if squared > reach * reach:
-                    lower = math.sqrt(squared) - c[2] - c[3] - c[0] - c[1]
-                    if lower > threshold + 1e-6:
-                        out[i, p] = lower
-                        continue
-            out[i, p] = _cc(v, c)
+            lower = cc_bound(v, c, threshold) if cull else -np.inf
+            out[i, p] = lower if lower > -np.inf else _cc(v, c)
 
 
 @njit(cache=True)

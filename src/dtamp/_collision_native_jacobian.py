@@ -74,6 +74,7 @@ from dtamp._collision_native import (
     _clip01,
     _matmul3,
     _safe_div,
+    cc_bound,
     forward,
     hermite_weights,
     primitives,
@@ -439,6 +440,7 @@ def _linearization_loop(
     local, s_values, mounts, fixed, sources, joints_a, capsules_a, boxes_a, joints_b, capsules_b, boxes_b,
     gather, constants, pairs, settings, values, jacobian,
 ):  # fmt: skip
+    """A family's rows and the Jacobians of those below zero at each instance (see the module's docstring)."""
     h, margin, switch_weights = settings[0], settings[1], int(settings[2])
     instances, width = local.shape
     size = fixed.shape[1]
@@ -507,11 +509,17 @@ def _linearization_loop(
                         _chain(c, row + end, grad, count, gather[p], owner, sources, dims, w, geometry_jac, d_config,
                                jacobian)  # fmt: skip
                 continue
-            if kernel == 1 and _cb_bound(v, con) > margin + 1e-6:
-                values[c, row] = scale * (_cb_bound(v, con) - margin)
-                continue
-            if kernel == 2 and _bb_bound(v, con) > margin + 1e-6:
-                values[c, row] = scale * (_bb_bound(v, con) - margin)
+            # The cost kernels' bounds: a pair they clear gets its bound and no Jacobian.
+            if kernel == 0:
+                lower = cc_bound(v, con, margin)
+            elif kernel == 1:
+                lower = _cb_bound(v, con)
+            elif kernel == 2:
+                lower = _bb_bound(v, con)
+            else:
+                lower = -np.inf
+            if lower > margin + 1e-6:
+                values[c, row] = scale * (lower - margin)
                 continue
             if kernel == 0:
                 d = _cc(v, con) - margin

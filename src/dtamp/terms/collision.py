@@ -51,6 +51,13 @@ on whole batches, components first (``_COMPONENT_FIRST``, ``pair_bounds``),
 not through ``vmap``, and each robot's world geometry comes from one table
 per robot model (:meth:`_Builder.robot_table`), computed once per cost
 evaluation for all the families that read it.
+
+With native kernels (``DTAMP_NATIVE=on``, :func:`dtamp._config.native_kernels`)
+the values, the tables and the active-set linearization
+(:meth:`_FamilySpec.batch_linearize`) run as Numba loops inside the same
+XLA programs (:mod:`dtamp._collision_native`,
+:mod:`dtamp._collision_native_jacobian`); the JAX code here stays their
+reference and the path on every other configuration.
 """
 
 from __future__ import annotations
