@@ -121,8 +121,8 @@ def _clip01(x):
 
 
 @njit(cache=True)
-def _cc(v, c):
-    """capsule_capsule_distance: v = a1, b1, a2, b2; c = r1, r2."""
+def cc_closest(v):
+    """Parameters (s, t) of the closest points of the axes, v = a1, b1, a2, b2 (segment_closest_parameters)."""
     d10, d11, d12 = v[3] - v[0], v[4] - v[1], v[5] - v[2]
     d20, d21, d22 = v[9] - v[6], v[10] - v[7], v[11] - v[8]
     r0, r1, r2 = v[0] - v[6], v[1] - v[7], v[2] - v[8]
@@ -149,9 +149,16 @@ def _cc(v, c):
         t = 0.0
     elif point1:
         t = _clip01(f / safe_e)
-    g0 = v[0] + s * d10 - v[6] - t * d20
-    g1 = v[1] + s * d11 - v[7] - t * d21
-    g2 = v[2] + s * d12 - v[8] - t * d22
+    return s, t
+
+
+@njit(cache=True)
+def _cc(v, c):
+    """capsule_capsule_distance: v = a1, b1, a2, b2; c = r1, r2."""
+    s, t = cc_closest(v)
+    g0 = v[0] + s * (v[3] - v[0]) - v[6] - t * (v[9] - v[6])
+    g1 = v[1] + s * (v[4] - v[1]) - v[7] - t * (v[10] - v[7])
+    g2 = v[2] + s * (v[5] - v[2]) - v[8] - t * (v[11] - v[8])
     return math.sqrt(g0 * g0 + g1 * g1 + g2 * g2 + _EPS) - c[0] - c[1]
 
 
@@ -236,15 +243,21 @@ def _cb(v, c):
 
 
 @njit(cache=True)
-def _bb(v, c):
-    """box_box_distance: v = R1 (row-major), center1, R2, center2; c = half extents 1, 2."""
+def bb_gaps(v, c, axes, norms, usable, gaps):
+    """The 15 separating axes of two boxes, their gaps and the log-sum-exp's (top, total).
+
+    ``v`` = R1 (row-major), center1, R2, center2; ``c`` = half extents 1, 2.
+    Fills ``axes`` [15, 3] (unit), ``norms`` [15] (the cross products'
+    norms, floored at 1e-6; 1 for face axes), ``usable`` and ``gaps`` (-1e3
+    where a cross axis is unusable).
+    """
     tau = 5e-4  # dtamp._collision.BOX_SMOOTHING
-    axes = np.empty((15, 3))
-    usable = np.ones(15, dtype=np.bool_)
     for k in range(3):
         for m in range(3):
             axes[k, m] = v[3 * m + k]
             axes[3 + k, m] = v[12 + 3 * m + k]
+    for k in range(6):
+        norms[k], usable[k] = 1.0, True
     for i in range(3):
         for j in range(3):
             u0, u1, u2 = v[i], v[3 + i], v[6 + i]
@@ -253,9 +266,9 @@ def _bb(v, c):
             norm = math.sqrt(x0 * x0 + x1 * x1 + x2 * x2 + _EPS)
             usable[6 + 3 * i + j] = norm > 1e-6
             scale = max(norm, 1e-6)
+            norms[6 + 3 * i + j] = scale
             axes[6 + 3 * i + j, 0], axes[6 + 3 * i + j, 1], axes[6 + 3 * i + j, 2] = x0 / scale, x1 / scale, x2 / scale
     off0, off1, off2 = v[21] - v[9], v[22] - v[10], v[23] - v[11]
-    gaps = np.empty(15)
     for k in range(15):
         a0, a1, a2 = axes[k, 0], axes[k, 1], axes[k, 2]
         gap = abs(a0 * off0 + a1 * off1 + a2 * off2)
@@ -271,6 +284,15 @@ def _bb(v, c):
     total = 0.0
     for k in range(15):
         total += math.exp(gaps[k] / tau - top)
+    return top, total
+
+
+@njit(cache=True)
+def _bb(v, c):
+    """box_box_distance: v = R1 (row-major), center1, R2, center2; c = half extents 1, 2."""
+    tau = 5e-4  # dtamp._collision.BOX_SMOOTHING
+    axes, norms, usable, gaps = np.empty((15, 3)), np.empty(15), np.empty(15, dtype=np.bool_), np.empty(15)
+    top, total = bb_gaps(v, c, axes, norms, usable, gaps)
     return tau * (math.log(total) + top) - tau * math.log(15.0)
 
 

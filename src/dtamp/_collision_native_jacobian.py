@@ -74,7 +74,9 @@ from dtamp._collision_native import (
     _clip01,
     _matmul3,
     _safe_div,
+    bb_gaps,
     cc_bound,
+    cc_closest,
     forward,
     hermite_weights,
     primitives,
@@ -96,32 +98,9 @@ _HAND_CONTACT_WEIGHT = 0.25
 @njit(cache=True)
 def _cc_gradient(v, c, g):
     """Capsule-capsule distance and its gradient over v = a1, b1, a2, b2 (dtamp.terms.collision._cc_gradient)."""
+    s, t = cc_closest(v)
     d10, d11, d12 = v[3] - v[0], v[4] - v[1], v[5] - v[2]
     d20, d21, d22 = v[9] - v[6], v[10] - v[7], v[11] - v[8]
-    r0, r1, r2 = v[0] - v[6], v[1] - v[7], v[2] - v[8]
-    a = d10 * d10 + d11 * d11 + d12 * d12
-    e = d20 * d20 + d21 * d21 + d22 * d22
-    f = d20 * r0 + d21 * r1 + d22 * r2
-    cc = d10 * r0 + d11 * r1 + d12 * r2
-    b = d10 * d20 + d11 * d21 + d12 * d22
-    denom = a * e - b * b
-    safe_a, safe_e = max(a, _TINY), max(e, _TINY)
-    s = _clip01((b * f - cc * e) / max(denom, _TINY)) if denom > _TINY * max(a * e, _TINY) else 0.0
-    t = (b * s + f) / safe_e
-    if t < 0.0:
-        s = _clip01(-cc / safe_a)
-    elif t > 1.0:
-        s = _clip01((b - cc) / safe_a)
-    t = _clip01(t)
-    point1, point2 = a <= _TINY, e <= _TINY
-    if point1:
-        s = 0.0
-    elif point2:
-        s = _clip01(-cc / safe_a)
-    if point2:
-        t = 0.0
-    elif point1:
-        t = _clip01(f / safe_e)
     gap = (v[0] + s * d10 - v[6] - t * d20, v[1] + s * d11 - v[7] - t * d21, v[2] + s * d12 - v[8] - t * d22)
     length = math.sqrt(gap[0] * gap[0] + gap[1] * gap[1] + gap[2] * gap[2] + _EPS)
     for i in range(3):
@@ -240,40 +219,11 @@ def _cb_gradient(v, c, g):
 @njit(cache=True)
 def _bb_gradient(v, c, g):
     """Box-box distance and its gradient over v = R1 (row-major), centre 1, R2, centre 2 (24 values)."""
-    value = _bb(v, c)
     tau = 5e-4  # dtamp._collision.BOX_SMOOTHING
-    axes = np.empty((15, 3))
-    norms = np.ones(15)
-    usable = np.ones(15, dtype=np.bool_)
-    for k in range(3):
-        for m in range(3):
-            axes[k, m] = v[3 * m + k]
-            axes[3 + k, m] = v[12 + 3 * m + k]
-    for i in range(3):
-        for j in range(3):
-            u0, u1, u2 = v[i], v[3 + i], v[6 + i]
-            w0, w1, w2 = v[12 + j], v[15 + j], v[18 + j]
-            x0, x1, x2 = u1 * w2 - u2 * w1, u2 * w0 - u0 * w2, u0 * w1 - u1 * w0
-            norm = math.sqrt(x0 * x0 + x1 * x1 + x2 * x2 + _EPS)
-            usable[6 + 3 * i + j] = norm > 1e-6
-            scale = max(norm, 1e-6)
-            norms[6 + 3 * i + j] = scale
-            axes[6 + 3 * i + j, 0], axes[6 + 3 * i + j, 1], axes[6 + 3 * i + j, 2] = x0 / scale, x1 / scale, x2 / scale
+    axes, norms, usable, gaps = np.empty((15, 3)), np.empty(15), np.empty(15, dtype=np.bool_), np.empty(15)
+    top, total = bb_gaps(v, c, axes, norms, usable, gaps)
+    value = tau * (math.log(total) + top) - tau * math.log(15.0)
     off = (v[21] - v[9], v[22] - v[10], v[23] - v[11])
-    gaps = np.empty(15)
-    for k in range(15):
-        a0, a1, a2 = axes[k, 0], axes[k, 1], axes[k, 2]
-        support = 0.0
-        for m in range(3):
-            support += abs(a0 * v[m] + a1 * v[3 + m] + a2 * v[6 + m]) * c[m]
-            support += abs(a0 * v[12 + m] + a1 * v[15 + m] + a2 * v[18 + m]) * c[3 + m]
-        gaps[k] = abs(a0 * off[0] + a1 * off[1] + a2 * off[2]) - support if usable[k] else -1e3
-    top = -np.inf
-    for k in range(15):
-        top = max(top, gaps[k] / tau)
-    total = 0.0
-    for k in range(15):
-        total += math.exp(gaps[k] / tau - top)
     for i in range(24):
         g[i] = 0.0
     ga = np.empty(3)
