@@ -3,7 +3,8 @@
 For each scene, two problems are built and compiled, one with the native
 kernels and one without (``DTAMP_NATIVE`` is read when a problem is built).
 Each is solved once (the iterations, statuses and final iterates are
-compared: the native kernels should give the same iterates). Then
+compared: the native kernels should take the same path, to within the
+rounding of the linearization's sums). Then
 ``--rounds`` rounds (default 6) alternate between them: one cost
 evaluation's mean over 20 calls at the initial guess and at the solution,
 and one steady solve each. The machine's speed swings within minutes, so
