@@ -374,13 +374,52 @@ def _cc_loop(geometry, gather, constants, settings, out):
     ``constants`` per pair: the radii, then the half lengths of the axes.
     """
     threshold, cull = settings[0], settings[1] != 0.0
+    count = gather.shape[0]
     v = np.empty(gather.shape[1])
+    # The capsules the pairs read (known by their end points' first geometry
+    # index): their midpoints once per instance, not once per pair.
+    ends = np.empty((2 * count, 2), dtype=np.int64)
+    slot = np.empty((count, 2), dtype=np.int64)
+    known = 0
+    for p in range(count):
+        for side in range(2):
+            a, b = gather[p, 6 * side], gather[p, 6 * side + 3]
+            found = -1
+            for k in range(known):
+                if ends[k, 0] == a and ends[k, 1] == b:
+                    found = k
+                    break
+            if found < 0:
+                ends[known, 0], ends[known, 1] = a, b
+                found = known
+                known += 1
+            slot[p, side] = found
+    reach = np.empty(count)
+    for p in range(count):
+        c = constants[p]
+        reach[p] = threshold + 1e-6 + c[0] + c[1] + c[2] + c[3]
+    middle = np.empty((known, 3))
     for i in range(geometry.shape[0]):
-        for p in range(gather.shape[0]):
-            _gather(geometry, i, gather, p, v)
+        if cull:
+            for k in range(known):
+                for j in range(3):
+                    middle[k, j] = 0.5 * (geometry[i, ends[k, 0] + j] + geometry[i, ends[k, 1] + j])
+        for p in range(count):
             c = constants[p]
-            lower = cc_bound(v, c, threshold) if cull else -np.inf
-            out[i, p] = lower if lower > -np.inf else _cc(v, c)
+            if cull:
+                # cc_bound, from the shared midpoints (the same operations).
+                first, second = slot[p, 0], slot[p, 1]
+                m0 = middle[first, 0] - middle[second, 0]
+                m1 = middle[first, 1] - middle[second, 1]
+                m2 = middle[first, 2] - middle[second, 2]
+                squared = m0 * m0 + m1 * m1 + m2 * m2
+                if squared > reach[p] * reach[p]:
+                    lower = math.sqrt(squared) - c[2] - c[3] - c[0] - c[1]
+                    if lower > threshold + 1e-6:
+                        out[i, p] = lower
+                        continue
+            _gather(geometry, i, gather, p, v)
+            out[i, p] = _cc(v, c)
 
 
 @njit(cache=True)
