@@ -314,3 +314,44 @@ def test_native_kernels_find_the_wall_plan(monkeypatch, tmp_path):
     report = check_result(tmp_path)
     assert report.ok, report.describe()
     assert report.worst["collision"] <= 5e-3
+
+
+def test_native_capsule_pairs_sharing_capsules():
+    """Pairs among a few capsules (a robot's links): midpoints once per capsule, the values as if per pair."""
+    rng = np.random.default_rng(7)
+    instances, capsules = 50, 7
+    ends = rng.normal(size=(instances, capsules, 2, 3)) * 0.3
+    # Rigid capsules: the same axis length at every instance.
+    ends[:, :, 1] = ends[:, :, 0] + (ends[0, :, 1] - ends[0, :, 0])
+    radii = rng.uniform(0.02, 0.08, capsules)
+    half = 0.5 * np.linalg.norm(ends[0, :, 1] - ends[0, :, 0], axis=-1)
+    # The layout of a source: every a, then every b.
+    flat = np.concatenate([ends[:, :, 0].reshape(instances, -1), ends[:, :, 1].reshape(instances, -1)], axis=1)
+    pairs = [(i, j) for i in range(capsules) for j in range(i + 1, capsules)]
+    gather = np.array(
+        [
+            [
+                *(3 * i + np.arange(3)),
+                *(3 * (capsules + i) + np.arange(3)),
+                *(3 * j + np.arange(3)),
+                *(3 * (capsules + j) + np.arange(3)),
+            ]
+            for i, j in pairs
+        ]  # fmt: skip
+    )
+    constants = np.array([[radii[i], radii[j], half[i], half[j]] for i, j in pairs])
+    _collision_native.ensure_registered()
+    out = np.asarray(
+        jax.jit(
+            lambda g: collision_terms._native_values(
+                "cc", g, gather, jnp.asarray(constants), np.zeros(len(pairs), bool), None, THRESHOLD
+            )
+        )(jnp.asarray(flat))
+    )
+    exact = _exact("cc", flat[:, gather], constants)
+    near = exact <= THRESHOLD + 1e-6
+    assert near.sum() > 10 and (~near).sum() > 100
+    np.testing.assert_allclose(out[near], exact[near], rtol=0, atol=1e-13)
+    bounded = np.abs(out - exact) > 1e-13
+    assert bounded.sum() > 100
+    assert np.all(out[bounded] > THRESHOLD + 1e-6) and np.all(out[bounded] <= exact[bounded] + 1e-12)
