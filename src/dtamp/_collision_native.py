@@ -308,11 +308,9 @@ def _bf(v, c):
 
 @njit(cache=True)
 def _box_value_batch(v, r, p0, p1, p2, c0, c1, c2, h0, h1, h2):
-    """point_box_distance_batch: the same distance, as the bounds compute it."""
+    """point_box_distance_batch: the distance of point p to the box (rotation at v[r:r + 9], centre c)."""
     l0, l1, l2 = _box_local(v, r, p0, p1, p2, c0, c1, c2)
-    q0, q1, q2 = abs(l0) - h0, abs(l1) - h1, abs(l2) - h2
-    m0, m1, m2 = max(q0, 0.0), max(q1, 0.0), max(q2, 0.0)
-    return math.sqrt(m0 * m0 + m1 * m1 + m2 * m2 + _EPS) + min(max(max(q0, q1), q2), 0.0)
+    return _box_value(l0, l1, l2, h0, h1, h2)
 
 
 @njit(cache=True)

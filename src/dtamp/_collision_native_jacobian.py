@@ -90,6 +90,8 @@ _EPS = 1e-18
 _SMALL_ANGLE_SQ = 1e-8
 #: dtamp.terms.collision.HAND_CONTACT_WEIGHT
 _HAND_CONTACT_WEIGHT = 0.25
+#: Geometry values each kernel reads, by its index in ``KERNELS`` (cc, cb, bb, cf, bf).
+_READS = (12, 18, 24, 6, 12)
 
 
 # -- pair gradients ----------------------------------------------------
@@ -397,7 +399,7 @@ def _linearization_loop(
     dims = np.zeros(sources.shape[0], dtype=np.int64)
     owner = np.zeros(size, dtype=np.int64)
     for n in range(sources.shape[0]):
-        kind, lo, hi, offset = sources[n, 0], sources[n, 1], sources[n, 2], sources[n, 3]
+        lo, hi, offset = sources[n, 1], sources[n, 2], sources[n, 3]
         dims[n] = (hi - lo) // 4
         end = offset + 6 * sources[n, 4] + 12 * sources[n, 5]
         for i in range(offset, end):
@@ -412,6 +414,7 @@ def _linearization_loop(
     step, turn, tmp = np.empty((3, 3)), np.empty((3, 3)), np.empty((3, 3))
     v, grad = np.empty(24), np.empty(24)
     d_config = np.zeros((sources.shape[0], depth))
+    factor_grad = np.empty(max(1, switch_weights))
     for c in range(instances):
         w = hermite_weights(s_values[c], h)
         geometry[:] = fixed[c]
@@ -429,10 +432,9 @@ def _linearization_loop(
             forward(config, mounts[c, 16 * kind : 16 * kind + 16], joints, rot, pos, axes, origins, step, turn, tmp)
             primitives(rot, pos, capsules, boxes, geometry[offset:])
             _robot_jacobian(rot, pos, axes, origins, joints, capsules, boxes, geometry, offset, geometry_jac)
-        factor, factor_grad = 1.0, np.zeros(max(1, switch_weights))
+        factor = 1.0
         if switch_weights:
-            for m in range(switch_weights):
-                factor_grad[m] = 1.0
+            factor_grad[:] = 1.0
             for m in range(switch_weights):
                 value, slope = _hand_switch(local[c, width - switch_weights + m])
                 factor *= value
@@ -442,7 +444,7 @@ def _linearization_loop(
         for p in range(pairs.shape[0]):
             kernel, row, switched = pairs[p, 0], pairs[p, 1], pairs[p, 2] != 0
             con = constants[p]
-            count = 12 if kernel == 0 else (18 if kernel == 1 else (24 if kernel == 2 else (6 if kernel == 3 else 12)))
+            count = _READS[kernel]
             if switched and factor == 0.0:
                 values[c, row] = 0.0
                 continue

@@ -62,13 +62,13 @@ def cache_dir() -> Path | None:
 
 
 def native_kernels() -> bool:
-    """Whether the cost kernels call dtamp's native collision kernels (:mod:`dtamp._native`).
+    """Whether the solver's kernels call dtamp's native collision kernels (:mod:`dtamp._native`).
 
     Opt-in: ``DTAMP_NATIVE=on`` (or ``1``, ``true``, ``yes``), on the CPU
     backend, with Numba installed (``pip install "dtamp[native]"``). They
-    make a steady cost evaluation faster but each process that builds a
-    problem with collisions pays 0.2-0.7 s to import Numba and load them
-    (docs/method.md, "Native collision kernels"). Asked for without Numba,
+    make a steady cost evaluation and linearization faster, but each process
+    that builds a problem with collisions pays 0.45-0.7 s to import Numba
+    and load them (docs/method.md, "Native collision kernels"). Asked for without Numba,
     a warning says so and the JAX code runs; on other backends the JAX code
     runs silently. Either way the costs are the same.
     """

@@ -520,8 +520,7 @@ class _FamilySpec:
         robot_args = []
         for k in range(2):
             if k < len(robots):
-                i = robots[k].index
-                robot_args += native.robot_table_inputs(self.builder.scene.robots[i].model, self.builder.models[i])
+                robot_args += self.builder.native_robot_inputs(robots[k].index)
             else:
                 robot_args += [np.zeros((1, 39)), np.zeros((1, 7)), np.zeros((1, 13))]
         kinds = {"object": 2, "obstacles": 3}
@@ -696,6 +695,7 @@ class _Builder:
         floors = [s for s in self.scene.surfaces if not s.bounded]
         self.floor = float(floors[0].height) if floors else None
         self._tables: dict[tuple, SharedTable] = {}
+        self._native_robots: dict[int, tuple[np.ndarray, np.ndarray, np.ndarray]] = {}
         # Each robot's model key, computed once: table rows are looked up per instance.
         self._model_keys = [_model_key(r.model, cm) for r, cm in zip(self.scene.robots, self.models, strict=True)]
 
@@ -793,10 +793,16 @@ class _Builder:
             )
         return self._tables[key]
 
+    def native_robot_inputs(self, i: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Robot ``i``'s joints, capsules and boxes as the native kernels read them (once per robot)."""
+        if i not in self._native_robots:
+            self._native_robots[i] = _native_kernels().robot_table_inputs(self.scene.robots[i].model, self.models[i])
+        return self._native_robots[i]
+
     def _native_table(self, i: int) -> Callable[[jax.Array, dict], jax.Array]:
         """The robot table's rows in one native call (:data:`dtamp._collision_native.TABLE_TARGET`)."""
         native = _native_kernels()
-        joints, capsules, boxes = native.robot_table_inputs(self.scene.robots[i].model, self.models[i])
+        joints, capsules, boxes = self.native_robot_inputs(i)
         width = 6 * capsules.shape[0] + 12 * boxes.shape[0]
         settings = np.array([self.h], dtype=float)
 
