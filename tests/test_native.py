@@ -12,7 +12,7 @@ from scipy.spatial.transform import Rotation
 
 import dtamp
 from dtamp import _collision_native, _config
-from dtamp._transcription import initial_guess
+from dtamp._transcription import _active_capacity, _active_set_terms, initial_guess
 from dtamp.terms import collision as collision_terms
 
 REPO = Path(__file__).resolve().parents[1]
@@ -250,14 +250,36 @@ def test_native_object_geometry_jacobian_equals_autodiff():
         np.testing.assert_allclose(jac, jax.jacfwd(geometry)(jnp.asarray(pose)), rtol=0, atol=1e-12)
 
 
-def test_native_linearization_equals_the_jax_linearization(monkeypatch):
-    """Every wall.yaml collision family at points with many rows violated.
+def _accumulations(problem, k, penalty, grad0, hess0):
+    """Family ``k``'s active-set linearization, (x, violated instances) -> (cost, grad, hess, worst): JAX, native."""
+    family, keep, run = problem.families[k], problem._scatter_keep[k], problem._runs[k]
+    # Device arrays, as the kernels read them.
+    idx, params, weight = jax.tree_util.tree_map(jnp.asarray, problem._data[k])
+    target = jnp.asarray(problem._scatter[k][1])
 
-    Rows below zero: the values and Jacobians of ``linearize`` (the hand's
-    switched rows with their switch's derivative included); the others: a
-    value >= 0 and a zero Jacobian row. Every kernel but box-floor has
-    violated rows here (no robot box of wall.yaml is paired with the floor:
-    the Kinova's platform stands on it).
+    def reference(x, violated):
+        return _active_set_terms(
+            family.residual, "inequality", weight, family.linearize, _active_capacity(family), run, violated,
+            x, penalty, idx, params, grad0, hess0, target, keep,
+        )  # fmt: skip
+
+    def native(x, violated):
+        scale = jnp.sqrt(weight * penalty[1])
+        return family.batch_accumulate(x, idx, params, violated, scale, grad0, hess0, target, keep, run)
+
+    return jax.jit(reference), jax.jit(native)
+
+
+def test_native_linearization_equals_the_jax_linearization(monkeypatch):
+    """Every wall.yaml collision family's active-set linearization, at points with many rows violated.
+
+    The native call (``batch_accumulate``) against the JAX path
+    (``_active_set_terms`` over ``linearize``): the cubic penalty's cost,
+    ``J^T r``, ``J^T J`` and the largest violation, added to a gradient and
+    ``J^T J`` that are not zero. The rows violated there cover every kernel
+    but box-floor (no robot box of wall.yaml is paired with the floor: the
+    Kinova's platform stands on it) and the hand's switched rows between 0
+    and 1, whose Jacobian includes the switch's derivative.
     """
     monkeypatch.setenv("DTAMP_NATIVE", "on")
     scene = dtamp.load_scene(REPO / "scenes" / "paper" / "wall.yaml")
@@ -267,33 +289,46 @@ def test_native_linearization_equals_the_jax_linearization(monkeypatch):
     points = [start + scale * rng.normal(size=start.shape) for scale in (0.3, 0.6, 1.0)]
     # Weights between 1/4 and 1/2, where the hand's switch is between 0 and 1.
     points.append(np.where(rng.uniform(size=start.shape) < 0.5, 0.4, points[0]))
+    penalty = jnp.array([1e3, 1e6])
+    grad0 = jnp.asarray(rng.normal(size=problem.size))
+    hess0 = jnp.asarray(rng.normal(size=problem.hessian_nnz + 1))
     covered: dict[int, int] = {}
-    switched_rows = 0
-    families = [(f, data) for f, data in zip(problem.families, problem._data, strict=True) if f.batch_linearize]
-    assert len(families) == len([f for f in problem.families if f.active_fraction])
-    for family, (idx, params, _) in families:
+    switched_rows = instances = 0
+    active = [k for k, f in enumerate(problem.families) if f.active_fraction]
+    assert active and all(problem.families[k].batch_accumulate is not None for k in active)
+    for k in active:
+        family, (idx, params, _) = problem.families[k], problem._data[k]
         spec = family.linearize.__self__  # type: ignore[union-attr]
         *_, pairs, _, rows = spec.native_linearization_inputs()
         kernel_of_row = np.zeros(rows, dtype=int)
         for kernel, row in pairs[:, :2]:
             kernel_of_row[row : row + (2 if kernel == 3 else 1)] = kernel
-        reference, native = jax.jit(jax.vmap(family.linearize)), jax.jit(family.batch_linearize)
+
+        reference, native = _accumulations(problem, k, penalty, grad0, hess0)
+        values = jax.jit(jax.vmap(family.linearize))
         for x in points:
-            local = jnp.asarray(x)[idx]
-            value, jac = (np.asarray(a) for a in reference(local, params))
-            got_value, got_jac = (np.asarray(a) for a in native(local, params))
-            violated = value < 0
-            np.testing.assert_array_equal(got_value < 0, violated)
-            assert np.all(got_value[~violated] >= 0)
-            assert np.all(got_jac[~violated] == 0)
-            np.testing.assert_allclose(got_value[violated], value[violated], rtol=0, atol=1e-13)
-            np.testing.assert_allclose(got_jac[violated], jac[violated], rtol=0, atol=1e-11)
+            x = jnp.asarray(x)
+            value = np.asarray(values(x[idx], params)[0])
+            violated = jnp.asarray(np.any(value < 0, axis=1))
+            (cost, grad, hess, worst), (got_cost, got_grad, got_hess, got_worst) = (
+                jax.tree_util.tree_map(np.asarray, f(x, violated)) for f in (reference, native)
+            )
+            np.testing.assert_allclose(got_cost, cost, rtol=1e-12)
+            np.testing.assert_allclose(got_worst, worst, rtol=1e-12)
+            # Where an instance is violated, the family adds to the gradient.
+            assert (np.max(np.abs(grad - grad0)) > 1.0) == bool(cost > 0.0)
+            instances += int(np.sum(violated))
+            np.testing.assert_allclose(got_grad, grad, rtol=0, atol=1e-9 * np.max(np.abs(grad)))
+            np.testing.assert_allclose(got_hess, hess, rtol=0, atol=1e-9 * np.max(np.abs(hess)))
+            rows_violated = value < 0
             for kernel in np.unique(kernel_of_row):
-                covered[kernel] = covered.get(kernel, 0) + int(violated[:, kernel_of_row == kernel].sum())
+                covered[kernel] = covered.get(kernel, 0) + int(rows_violated[:, kernel_of_row == kernel].sum())
             if spec.switch_weights:
-                switched_rows += int(violated[:, spec.pairs.switched].sum())
+                switched = rows_violated[:, spec.pairs.switched]
+                switched_rows += int(switched.sum())
     assert all(covered.get(k, 0) > 0 for k in range(4)), covered
     assert switched_rows > 0
+    assert instances > 400
 
 
 def test_native_kernels_find_the_wall_plan(monkeypatch, tmp_path):
@@ -303,7 +338,7 @@ def test_native_kernels_find_the_wall_plan(monkeypatch, tmp_path):
     monkeypatch.setenv("DTAMP_NATIVE", "on")
     scene = dtamp.load_scene(REPO / "scenes" / "paper" / "wall.yaml")
     problem = dtamp.build_problem(scene)
-    assert all(f.batch_linearize is not None for f in problem.families if f.active_fraction)
+    assert all(f.batch_accumulate is not None for f in problem.families if f.active_fraction)
     result = dtamp.solve(scene, problem=problem)
     assert result.converged
     kinds = [(e.type, e.robot or e.source, e.target) for e in result.events]

@@ -105,7 +105,7 @@ def ensure_registered() -> None:
 
     _native.register(PAIR_TARGET, _pair_handler)
     _native.register(TABLE_TARGET, _table_handler)
-    _native.register(LINEARIZATION_TARGET, _collision_native_jacobian.linearization_handler)
+    _native.register(LINEARIZATION_TARGET, _collision_native_jacobian.accumulation_handler)
 
 
 _TINY = 1e-12

@@ -1,12 +1,13 @@
-"""Native (Numba) linearization of a collision family's violated rows.
+"""Native (Numba) active-set linearization of a collision family.
 
 The active-set linearization (:func:`dtamp._transcription._active_set_terms`)
-needs, for a chunk of sample times, each row's value and, for the rows below
-zero, its Jacobian with respect to the instance's gathered variables. In
-JAX that is :meth:`dtamp.terms.collision._FamilySpec.linearize` under
-``vmap``: hundreds of small XLA operations per family (forward kinematics and
-its Jacobian, every pair's gradient, the chain through the Hermite weights).
-Here one call does it for the whole chunk, with the same formulas:
+differentiates the sample times with a violated row and adds their rows of
+the cubic penalty to the cost, ``J^T r`` and ``J^T J``. In JAX that is
+:meth:`dtamp.terms.collision._FamilySpec.linearize` under ``vmap``, chunk by
+chunk, then the penalty's scaling, the violated rows' blocks of ``J^T J``
+and their scatter: hundreds of small XLA operations per chunk. Here one call
+does the whole family (``ResidualFamily.batch_accumulate``), with the same
+formulas:
 
 * the sources' world geometry and its Jacobian over their configurations:
   robots by forward kinematics (:func:`dtamp._collision_native.forward`),
@@ -21,36 +22,46 @@ Here one call does it for the whole chunk, with the same formulas:
   mode through :func:`dtamp._collision.capsule_box_distance`), box-box by
   the softmax of the separating axes' gaps and the derivatives of the
   (normalized cross-product) axes, the half-space pairs trivially;
-* the chain to the node rows with the Hermite weights, and the hand switch
-  ``prod S(w_m)`` with its derivative.
+* the hand switch ``prod S(w_m)`` with its derivative;
+* the chain to the instance's variables, in reduced form: every column of
+  an instance's block is a Hermite weight of its sample time (or 1, for a
+  switch weight) times one of the few configuration coordinates of its
+  sources, so a row is its gradient ``g`` over those coordinates, the
+  instance's ``J^T J`` block is the weights' outer product times
+  ``sum s^2 g g^T`` (``s`` the penalty's slope) and ``J^T r`` likewise: a
+  15 x 15 sum per row instead of a 60 x 60 one.
 
 Rows are culled as in the cost kernels (:mod:`dtamp._collision_native`):
-a pair whose lower bound clears the margin gets that bound and a zero
-Jacobian row, a hand's pair whose switch is 0 gets 0; only the rows below
-zero get a Jacobian. That is what the cubic penalty reads: a row at or
-above zero adds nothing to the cost, its gradient or ``J^T J``
-(``ResidualFamily.batch_linearize``).
+a pair whose lower bound clears the margin, and a hand's pair whose switch
+is 0, is satisfied; only the rows below zero are differentiated, which is
+all the cubic penalty reads.
 
 The target ``dtamp_family_linearization`` takes
 
-0. ``local`` [C, L]: the gathered variables of the chunk's instances;
-1. ``s`` [C]: their sample times in the segment;
-2. ``mounts`` [C, 32]: the mount (4x4 row-major) of the family's first and
+0. ``x`` [N]: the variables; 1. ``indices`` [I, L] int32: each instance's;
+2. ``violated`` [I] int32: the instances to linearize (nonzero);
+3. ``s`` [I]: their sample times in the segment;
+4. ``mounts`` [I, 32]: the mount (4x4 row-major) of the family's first and
    second robot;
-3. ``fixed`` [C, G]: the geometry of the constant sources (obstacles), any
+5. ``fixed`` [I, G]: the geometry of the constant sources (obstacles), any
    values elsewhere;
-4. ``sources`` [S, 6] int32: kind (0 the first robot, 1 the second, 2 an
+6. ``sources`` [S, 6] int32: kind (0 the first robot, 1 the second, 2 an
    object, 3 constant), first and last gathered variable, offset in G,
    capsules, boxes;
-5-7. the first robot's ``joints``, ``capsules`` and ``boxes``
-   (:func:`dtamp._collision_native.robot_table_inputs`); 8-10. the second's;
-11. ``gather`` [P, 24] int32 and 12. ``constants`` [P, 6], padded;
-13. ``pairs`` [P, 3] int32: kernel index in ``KERNELS``, first row, 1 if
+7-9. the first robot's ``joints``, ``capsules`` and ``boxes``
+   (:func:`dtamp._collision_native.robot_table_inputs`); 10-12. the second's;
+13. ``gather`` [P, 24] int32 and 14. ``constants`` [P, 6], padded;
+15. ``pairs`` [P, 3] int32: kernel index in ``KERNELS``, first row, 1 if
     switched;
-14. ``settings`` [3]: segment duration, margin, number of switch weights
-    (the last gathered variables);
+16. ``settings`` [5]: segment duration, margin, number of switch weights
+    (the last gathered variables), the penalty's scale ``sqrt(weight mu)``,
+    instances per run of ``targets``;
+17. ``targets`` [runs, K] int32: where each run's kept block entries go in
+    ``hess``; 18. ``keep`` [K] int32: those entries (flat, in L x L);
+19. ``grad`` [N] and 20. ``hess`` [nnz + 1], aliased to the first two results;
 
-and returns the values [C, R] and the Jacobians [C, R, L].
+and returns ``grad`` and ``hess`` with the family added, and [cost,
+largest violation].
 """
 
 from __future__ import annotations
@@ -81,9 +92,9 @@ from dtamp._collision_native import (
     hermite_weights,
     primitives,
 )
-from dtamp._native import float64_matrix, float64_tensor3, float64_vector, int32_matrix, not_executing
+from dtamp._native import data_address, float64_matrix, float64_vector, int32_matrix, int32_vector, not_executing
 
-__all__ = ["LINEARIZATION_TARGET", "linearization_handler"]
+__all__ = ["LINEARIZATION_TARGET", "accumulation_handler"]
 
 _EPS = 1e-18
 #: dtamp._rotations' small-angle threshold on the squared angle (its Taylor branch below).
@@ -388,23 +399,50 @@ def _hand_switch(w):
 
 
 @njit(cache=True)
-def _linearization_loop(
-    local, s_values, mounts, fixed, sources, joints_a, capsules_a, boxes_a, joints_b, capsules_b, boxes_b,
-    gather, constants, pairs, settings, values, jacobian,
+def _accumulation_loop(
+    x, indices, violated, s_values, mounts, fixed, sources, joints_a, capsules_a, boxes_a, joints_b, capsules_b,
+    boxes_b, gather, constants, pairs, settings, targets, keep, grad, hess, stats,
 ):  # fmt: skip
-    """A family's rows and the Jacobians of those below zero at each instance (see the module's docstring)."""
+    """A family's active-set linearization, added into ``grad`` and ``hess`` (see the module's docstring)."""
     h, margin, switch_weights = settings[0], settings[1], int(settings[2])
-    instances, width = local.shape
+    scale, run = settings[3], int(settings[4])
+    instances, width = indices.shape
     size = fixed.shape[1]
-    dims = np.zeros(sources.shape[0], dtype=np.int64)
+    count_sources = sources.shape[0]
+    # Each source's configuration, then the switch weights: the reduced
+    # coordinates a row's Jacobian is a combination of. Column ``col`` of the
+    # instance's block is ``factor[col]`` (a Hermite weight, or 1 for a
+    # switch weight) times reduced coordinate ``coordinate[col]``.
+    dims = np.zeros(count_sources, dtype=np.int64)
+    first = np.zeros(count_sources, dtype=np.int64)
     owner = np.zeros(size, dtype=np.int64)
-    for n in range(sources.shape[0]):
+    reduced = 0
+    for n in range(count_sources):
         lo, hi, offset = sources[n, 1], sources[n, 2], sources[n, 3]
-        dims[n] = (hi - lo) // 4
+        dims[n] = (hi - lo) // 4 if sources[n, 0] != 3 else 0
+        first[n] = reduced
+        reduced += dims[n]
         end = offset + 6 * sources[n, 4] + 12 * sources[n, 5]
         for i in range(offset, end):
             owner[i] = n
+    switch_first = reduced
+    reduced += switch_weights
+    coordinate = np.full(width, -1, dtype=np.int64)
+    node_of = np.full(width, 4, dtype=np.int64)  # 4: weight 1
+    for n in range(count_sources):
+        lo = sources[n, 1]
+        for node in range(4):
+            for j in range(dims[n]):
+                coordinate[lo + node * dims[n] + j] = first[n] + j
+                node_of[lo + node * dims[n] + j] = node
+    for m in range(switch_weights):
+        coordinate[width - switch_weights + m] = switch_first + m
+    entries = keep.shape[0]
+    row_of, col_of = np.empty(entries, dtype=np.int64), np.empty(entries, dtype=np.int64)
+    for e in range(entries):
+        row_of[e], col_of[e] = keep[e] // width, keep[e] % width
     depth = max(1, dims.max())
+    local = np.empty(width)
     geometry = np.empty(size)
     geometry_jac = np.zeros((size, depth))
     config = np.empty(depth)
@@ -412,19 +450,27 @@ def _linearization_loop(
     rot, pos = np.empty((frames, 3, 3)), np.empty((frames, 3))
     axes, origins = np.empty((frames, 3)), np.empty((frames, 3))
     step, turn, tmp = np.empty((3, 3)), np.empty((3, 3)), np.empty((3, 3))
-    v, grad = np.empty(24), np.empty(24)
-    d_config = np.zeros((sources.shape[0], depth))
+    v, pair_grad = np.empty(24), np.empty(24)
+    row_grad = np.empty(max(1, reduced))
+    normal = np.zeros((max(1, reduced), max(1, reduced)))
+    rhs = np.zeros(max(1, reduced))
     factor_grad = np.empty(max(1, switch_weights))
+    column_factor = np.empty(width)
+    cost, worst = 0.0, 0.0
     for c in range(instances):
+        if violated[c] == 0:
+            continue
+        for col in range(width):
+            local[col] = x[indices[c, col]]
         w = hermite_weights(s_values[c], h)
         geometry[:] = fixed[c]
-        for n in range(sources.shape[0]):
+        for n in range(count_sources):
             kind, lo, dim, offset = sources[n, 0], sources[n, 1], dims[n], sources[n, 3]
             if kind == 3:
                 continue
             for j in range(dim):
-                config[j] = w[0] * local[c, lo + j] + w[1] * local[c, lo + dim + j] + w[2] * local[c, lo + 2 * dim + j]
-                config[j] += w[3] * local[c, lo + 3 * dim + j]
+                config[j] = w[0] * local[lo + j] + w[1] * local[lo + dim + j] + w[2] * local[lo + 2 * dim + j]
+                config[j] += w[3] * local[lo + 3 * dim + j]
             if kind == 2:
                 _object_geometry(config, geometry, offset, geometry_jac)
                 continue
@@ -436,111 +482,149 @@ def _linearization_loop(
         if switch_weights:
             factor_grad[:] = 1.0
             for m in range(switch_weights):
-                value, slope = _hand_switch(local[c, width - switch_weights + m])
+                value, slope = _hand_switch(local[width - switch_weights + m])
                 factor *= value
                 for n in range(switch_weights):
                     factor_grad[n] *= slope if n == m else value
-        jacobian[c, :, :] = 0.0
+        normal[:, :] = 0.0
+        rhs[:] = 0.0
+        any_row = False
         for p in range(pairs.shape[0]):
-            kernel, row, switched = pairs[p, 0], pairs[p, 1], pairs[p, 2] != 0
+            kernel, switched = pairs[p, 0], pairs[p, 2] != 0
             con = constants[p]
             count = _READS[kernel]
             if switched and factor == 0.0:
-                values[c, row] = 0.0
-                continue
+                continue  # the row is 0: satisfied
             for k in range(count):
                 v[k] = geometry[gather[p, k]]
-            scale = factor if switched else 1.0
-            if kernel == 3:  # capsule-floor: both ends, two rows
-                for end in range(2):
+            row_scale = factor if switched else 1.0
+            raw = 0.0
+            for end in range(2 if kernel == 3 else 1):
+                if kernel == 3:  # capsule-floor: both ends, two rows
                     d = v[2 + 3 * end] - con[1] - con[0] - margin
-                    values[c, row + end] = d
-                    if d < 0.0:
-                        grad[:] = 0.0
-                        grad[2 + 3 * end] = 1.0
-                        _chain(c, row + end, grad, count, gather[p], owner, sources, dims, w, geometry_jac, d_config,
-                               jacobian)  # fmt: skip
-                continue
-            # The cost kernels' bounds: a pair they clear gets its bound and no Jacobian.
-            if kernel == 0:
-                lower = cc_bound(v, con, margin)
-            elif kernel == 1:
-                lower = _cb_bound(v, con)
-            elif kernel == 2:
-                lower = _bb_bound(v, con)
-            else:
-                lower = -np.inf
-            if lower > margin + 1e-6:
-                values[c, row] = scale * (lower - margin)
-                continue
-            if kernel == 0:
-                d = _cc(v, con) - margin
-            elif kernel == 1:
-                d = _cb(v, con) - margin
-            elif kernel == 2:
-                d = _bb(v, con) - margin
-            else:
-                d = _bf(v, con) - margin
-            values[c, row] = scale * d
-            if not scale * d < 0.0:
-                continue
-            if kernel == 0:
-                _cc_gradient(v, con, grad)
-            elif kernel == 1:
-                _cb_gradient(v, con, grad)
-            elif kernel == 2:
-                _bb_gradient(v, con, grad)
-            else:
-                _bf_gradient(v, con, grad)
-            for k in range(count):
-                grad[k] *= scale
-            _chain(c, row, grad, count, gather[p], owner, sources, dims, w, geometry_jac, d_config, jacobian)
-            if switched:
-                for m in range(switch_weights):
-                    jacobian[c, row, width - switch_weights + m] += d * factor_grad[m]
+                    if not d < 0.0:
+                        if d != d:
+                            cost, worst = math.nan, math.nan
+                        continue
+                    pair_grad[:count] = 0.0
+                    pair_grad[2 + 3 * end] = 1.0
+                else:
+                    # The cost kernels' bounds: a pair they clear is satisfied.
+                    if kernel == 0:
+                        lower = cc_bound(v, con, margin)
+                    elif kernel == 1:
+                        lower = _cb_bound(v, con)
+                    elif kernel == 2:
+                        lower = _bb_bound(v, con)
+                    else:
+                        lower = -np.inf
+                    if lower > margin + 1e-6:
+                        continue
+                    if kernel == 0:
+                        raw = _cc(v, con) - margin
+                    elif kernel == 1:
+                        raw = _cb(v, con) - margin
+                    elif kernel == 2:
+                        raw = _bb(v, con) - margin
+                    else:
+                        raw = _bf(v, con) - margin
+                    d = row_scale * raw
+                    if not d < 0.0:
+                        if d != d:  # a non-finite row makes the cost non-finite, as in the JAX path
+                            cost, worst = math.nan, math.nan
+                        continue
+                    if kernel == 0:
+                        _cc_gradient(v, con, pair_grad)
+                    elif kernel == 1:
+                        _cb_gradient(v, con, pair_grad)
+                    elif kernel == 2:
+                        _bb_gradient(v, con, pair_grad)
+                    else:
+                        _bf_gradient(v, con, pair_grad)
+                    for k in range(count):
+                        pair_grad[k] *= row_scale
+                _reduce(pair_grad, count, gather[p], owner, sources, first, dims, geometry_jac, row_grad, reduced)
+                if switched and kernel != 3:
+                    for m in range(switch_weights):
+                        row_grad[switch_first + m] = raw * factor_grad[m]
+                # The cubic penalty's row: r = scale v^1.5, dr/dc = -1.5 scale v^0.5.
+                violation = -d
+                worst = max(worst, violation)
+                residual = scale * violation * math.sqrt(violation)
+                slope = -1.5 * scale * math.sqrt(violation)
+                cost += residual * residual
+                for a in range(reduced):
+                    ga = slope * row_grad[a]
+                    if ga == 0.0:
+                        continue
+                    rhs[a] += residual * ga
+                    for b in range(reduced):
+                        normal[a, b] += ga * slope * row_grad[b]
+                any_row = True
+        if not any_row:
+            continue
+        column_factor[:] = 1.0
+        for col in range(width):
+            if node_of[col] < 4:
+                column_factor[col] = w[node_of[col]]
+        for col in range(width):
+            a = coordinate[col]
+            if a >= 0 and rhs[a] != 0.0:
+                grad[indices[c, col]] += column_factor[col] * rhs[a]
+        target = targets[c // run]
+        for e in range(entries):
+            a, b = coordinate[row_of[e]], coordinate[col_of[e]]
+            if a >= 0 and b >= 0:
+                hess[target[e]] += column_factor[row_of[e]] * column_factor[col_of[e]] * normal[a, b]
+    stats[0], stats[1] = cost, worst
 
 
 @njit(cache=True)
-def _chain(c, row, grad, count, gathered, owner, sources, dims, w, geometry_jac, d_config, jacobian):
-    """A row's Jacobian over the node rows: the pair gradient x geometry Jacobian x Hermite weights."""
-    d_config[:, :] = 0.0
+def _reduce(pair_grad, count, gathered, owner, sources, first, dims, geometry_jac, row_grad, reduced):
+    """A row's gradient over the reduced coordinates: the pair gradient x the geometry Jacobian."""
+    row_grad[:reduced] = 0.0
     for k in range(count):
         g = gathered[k]
         n = owner[g]
-        if sources[n, 0] == 3 or grad[k] == 0.0:
+        if sources[n, 0] == 3 or pair_grad[k] == 0.0:
             continue
         for j in range(dims[n]):
-            d_config[n, j] += grad[k] * geometry_jac[g, j]
-    for n in range(sources.shape[0]):
-        if sources[n, 0] == 3:
-            continue
-        lo, dim = sources[n, 1], dims[n]
-        for node in range(4):
-            for j in range(dim):
-                jacobian[c, row, lo + node * dim + j] += w[node] * d_config[n, j]
+            row_grad[first[n] + j] += pair_grad[k] * geometry_jac[g, j]
 
 
 @cfunc(_SIGNATURE, cache=True)
-def linearization_handler(frame):
+def accumulation_handler(frame):
     if not_executing(frame):
         return 0
-    _linearization_loop(
-        float64_matrix(frame, 0, False),
-        float64_vector(frame, 1, False),
-        float64_matrix(frame, 2, False),
-        float64_matrix(frame, 3, False),
-        int32_matrix(frame, 4),
+    grad, hess = float64_vector(frame, 0, True), float64_vector(frame, 1, True)
+    # The gradient and J^T J come in as arguments 19 and 20, aliased to the
+    # results; where XLA could not alias them, copy them over first.
+    if data_address(frame, 19, False) != data_address(frame, 0, True):
+        grad[:] = float64_vector(frame, 19, False)
+    if data_address(frame, 20, False) != data_address(frame, 1, True):
+        hess[:] = float64_vector(frame, 20, False)
+    _accumulation_loop(
+        float64_vector(frame, 0, False),
+        int32_matrix(frame, 1),
+        int32_vector(frame, 2),
+        float64_vector(frame, 3, False),
+        float64_matrix(frame, 4, False),
         float64_matrix(frame, 5, False),
-        float64_matrix(frame, 6, False),
+        int32_matrix(frame, 6),
         float64_matrix(frame, 7, False),
         float64_matrix(frame, 8, False),
         float64_matrix(frame, 9, False),
         float64_matrix(frame, 10, False),
-        int32_matrix(frame, 11),
+        float64_matrix(frame, 11, False),
         float64_matrix(frame, 12, False),
         int32_matrix(frame, 13),
-        float64_vector(frame, 14, False),
-        float64_matrix(frame, 0, True),
-        float64_tensor3(frame, 1, True),
+        float64_matrix(frame, 14, False),
+        int32_matrix(frame, 15),
+        float64_vector(frame, 16, False),
+        int32_matrix(frame, 17),
+        int32_vector(frame, 18),
+        grad,
+        hess,
+        float64_vector(frame, 2, True),
     )
     return 0

@@ -31,8 +31,8 @@ from numba.extending import intrinsic
 from numba.np.numpy_support import carray as _carray
 
 __all__ = [
+    "data_address",
     "float64_matrix",
-    "float64_tensor3",
     "float64_vector",
     "int32_matrix",
     "int32_vector",
@@ -120,6 +120,12 @@ def _dim(buffer, k):
 
 
 @njit(cache=True)
+def data_address(frame, k, result):
+    """The data pointer of argument (or result) ``k``: an aliased argument and result share it."""
+    return word(_buffer(frame, 80 if result else 40, k), 3)
+
+
+@njit(cache=True)
 def float64_matrix(frame, k, result):
     """Argument (or result) ``k`` of the frame as a 2-d float64 array (row-major, XLA's default)."""
     buffer = _buffer(frame, 80 if result else 40, k)
@@ -145,10 +151,3 @@ def int32_vector(frame, k):
     """Argument ``k`` of the frame as a 1-d int32 array."""
     buffer = _buffer(frame, 40, k)
     return carray(_int32_at(word(buffer, 3)), (_dim(buffer, 0),))
-
-
-@njit(cache=True)
-def float64_tensor3(frame, k, result):
-    """Argument (or result) ``k`` of the frame as a 3-d float64 array (row-major)."""
-    buffer = _buffer(frame, 80 if result else 40, k)
-    return carray(_float64_at(word(buffer, 3)), (_dim(buffer, 0), _dim(buffer, 1), _dim(buffer, 2)))

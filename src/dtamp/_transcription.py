@@ -126,13 +126,18 @@ class ResidualFamily:
     #: since a satisfied inequality contributes nothing to the cubic penalty,
     #: its gradient or J^T J.
     active_fraction: float | None = None
-    #: Optional ``batch_linearize(locals [C, L], params) -> (values [C, m],
-    #: jacobians [C, m, L])`` for the active-set linearization in place of
-    #: ``vmap(linearize)``: equal to it on every row below zero, and on the
-    #: others any value >= 0 with any finite Jacobian row (the cubic penalty
-    #: reads neither), so that a family can skip the rows it can bound away
-    #: from contact. The step model's near rows keep ``linearize``.
-    batch_linearize: Callable[[jax.Array, Any], tuple[jax.Array, jax.Array]] | None = None
+    #: Optional ``batch_accumulate(x, indices, params, violated, scale, grad,
+    #: hess, targets, keep, run) -> (cost, grad, hess, worst)``: the whole
+    #: active-set linearization of the family in one call, in place of
+    #: differentiating its violated instances chunk by chunk. For each
+    #: instance with ``violated``, the rows of ``linearize`` below zero
+    #: enter the cubic penalty (``r = scale v^1.5``): the cost ``sum r^2``,
+    #: ``J^T r`` scatter-added into ``grad`` at the instance's ``indices``
+    #: and the entries ``keep`` (flat, of its L x L block) of ``J^T J``
+    #: into ``hess`` at ``targets[instance // run]``; ``worst`` is the
+    #: largest violation of those instances. The step model's near rows
+    #: keep ``linearize``.
+    batch_accumulate: Callable[..., tuple[jax.Array, jax.Array, jax.Array, jax.Array]] | None = None
     #: An inequality family whose rows near their bound enter the solver's
     #: step model as cubic penalties (``solver.step_model: collision_cubic``).
     near_model: bool = False
@@ -527,7 +532,7 @@ class Problem:
                 _active_capacity(f),
                 run,
                 f.batch_residual or jax.vmap(f.residual),
-                f.batch_linearize,
+                f.batch_accumulate,
             )
             for f, run in zip(self.families, self._runs, strict=True)
         )
@@ -927,17 +932,15 @@ def take(array: jax.Array, indices: jax.Array) -> jax.Array:
 def _family_terms(residual, kind, weight, mode, x, penalty, idx, params):
     """Values, scaled residuals and their Jacobian for one family.
 
-    ``mode``: ``"fwd"`` or ``"rev"`` (autodiff of ``residual``), a
-    ``linearize`` callable (vmapped), or ``("batch", batch_linearize)``.
+    ``mode``: ``"fwd"`` or ``"rev"`` (autodiff of ``residual``), or a
+    ``linearize`` callable (vmapped).
     """
 
     def with_aux(local, p):
         value = residual(local, p)
         return value, value
 
-    if isinstance(mode, tuple):
-        value, jac = mode[1](take(x, idx), params)
-    elif callable(mode):
+    if callable(mode):
         value, jac = jax.vmap(mode)(take(x, idx), params)  # pyright: ignore[reportGeneralTypeIssues]
     else:
         differentiate = jax.jacfwd if mode == "fwd" else jax.jacrev
@@ -1098,27 +1101,19 @@ def _linearize_impl(spec, keeps, x, penalty, data, scatter, violated, size, nnz)
     hess = jnp.zeros(nnz + 1)
     raw = []
     masks = _family_masks(violated, spec, data)
-    for (residual, kind, mode, capacity, run, _, batch), keep, (idx, params, weight), (run_idx, target) in zip(
+    for (residual, kind, mode, capacity, run, _, accumulate), keep, (idx, params, weight), (run_idx, target) in zip(
         spec, keeps, data, scatter, strict=True
     ):
         if capacity:
-            part, grad, hess, violation = _active_set_terms(
-                residual,
-                kind,
-                weight,
-                mode if batch is None else ("batch", batch),
-                capacity,
-                run,
-                next(masks),
-                x,
-                penalty,
-                idx,
-                params,
-                grad,
-                hess,
-                target,
-                keep,
-            )
+            violated = next(masks)
+            if accumulate is not None:
+                scale = jnp.sqrt(weight * penalty[1])
+                part, grad, hess, violation = accumulate(x, idx, params, violated, scale, grad, hess, target, keep, run)
+            else:
+                part, grad, hess, violation = _active_set_terms(
+                    residual, kind, weight, mode, capacity, run, violated, x, penalty, idx, params, grad, hess,
+                    target, keep,
+                )  # fmt: skip
             cost = cost + part
             raw.append(violation)
             continue

@@ -54,7 +54,7 @@ evaluation for all the families that read it.
 
 With native kernels (``DTAMP_NATIVE=on``, :func:`dtamp._config.native_kernels`)
 the values, the tables and the active-set linearization
-(:meth:`_FamilySpec.batch_linearize`) run as Numba loops inside the same
+(:meth:`_FamilySpec.batch_accumulate`) run as Numba loops inside the same
 XLA programs (:mod:`dtamp._collision_native`,
 :mod:`dtamp._collision_native_jacobian`); the JAX code here stays their
 reference and the path on every other configuration.
@@ -547,39 +547,65 @@ class _FamilySpec:
             row,
         )
 
-    def batch_linearize(self, local: jax.Array, p: dict) -> tuple[jax.Array, jax.Array]:
-        """Values [C, R] and Jacobians [C, R, L] of a chunk of instances in one native call.
+    def batch_accumulate(
+        self,
+        x: jax.Array,
+        indices: jax.Array,
+        p: dict,
+        violated: jax.Array,
+        scale: jax.Array,
+        grad: jax.Array,
+        hess: jax.Array,
+        targets: jax.Array,
+        keep: np.ndarray,
+        run: int,
+    ) -> tuple[jax.Array, jax.Array, jax.Array, jax.Array]:
+        """The active-set linearization of the whole family in one native call (``ResidualFamily.batch_accumulate``).
 
-        Equal to :meth:`linearize` on every row below zero; elsewhere a value
-        >= 0 (a bound, for the pairs it clears) and a zero Jacobian row
-        (:mod:`dtamp._collision_native_jacobian`). For the active-set
-        linearization only (``ResidualFamily.batch_linearize``).
+        The same rows, values and Jacobians as :meth:`linearize` on every
+        row below zero, summed into the cubic penalty's cost, ``grad`` and
+        ``hess`` as :func:`dtamp._transcription._active_set_terms` does
+        (:mod:`dtamp._collision_native_jacobian`).
         """
         if self._native_inputs is None:
             self._native_inputs = self.native_linearization_inputs()
-        *constant, rows = self._native_inputs
-        instances = local.shape[0]
+        *constant, settings, _rows = self._native_inputs
+        instances = indices.shape[0]
         robots = [s for s in self.sources if s.kind == "robot"]
         mounts = [p[s.param].reshape(instances, 16) for s in robots]
-        mounts += [jnp.zeros((instances, 16), local.dtype)] * (2 - len(mounts))
+        mounts += [jnp.zeros((instances, 16), x.dtype)] * (2 - len(mounts))
         fixed = [
-            jax.vmap(functools.partial(self._one_geometry, source))(local, p)
+            jax.vmap(functools.partial(self._one_geometry, source), in_axes=(None, 0))(x[:0], p)
             if source.kind == "obstacles"
-            else jnp.zeros((instances, source.size), local.dtype)
+            else jnp.zeros((instances, source.size), x.dtype)
             for source in self.sources
         ]
+        settings = jnp.concatenate([jnp.asarray(settings), jnp.stack([scale, jnp.asarray(float(run), x.dtype)])])
         call = jax.ffi.ffi_call(
             _native_kernels().LINEARIZATION_TARGET,
             (
-                jax.ShapeDtypeStruct((instances, rows), local.dtype),
-                jax.ShapeDtypeStruct((instances, rows, local.shape[1]), local.dtype),
+                jax.ShapeDtypeStruct(grad.shape, grad.dtype),
+                jax.ShapeDtypeStruct(hess.shape, hess.dtype),
+                jax.ShapeDtypeStruct((2,), x.dtype),
             ),
+            input_output_aliases={19: 0, 20: 1},
             vmap_method="sequential",
         )
-        values, jacobians = call(
-            local, p["s"], jnp.concatenate(mounts, axis=1), jnp.concatenate(fixed, axis=1), *constant
+        grad, hess, stats = call(
+            x,
+            indices,
+            violated.astype(jnp.int32),
+            p["s"],
+            jnp.concatenate(mounts, axis=1),
+            jnp.concatenate(fixed, axis=1),
+            *constant,
+            settings,
+            targets,
+            np.asarray(keep, dtype=np.int32),
+            grad,
+            hess,
         )
-        return values, jacobians
+        return stats[0], grad, hess, stats[1]
 
     def value(self, local: jax.Array, p: dict) -> jax.Array:
         d = _pair_values(self.pairs, self.geometry(local, p)) - self.margin
@@ -922,7 +948,7 @@ class _Builder:
                 # The broad phase and the batched kernels (a resting object
                 # touches its surface: nothing to cull, and its rows are few).
                 batch_residual=spec.batch_value if active_set else None,
-                batch_linearize=spec.batch_linearize if active_set and spec.native else None,
+                batch_accumulate=spec.batch_accumulate if active_set and spec.native else None,
                 # Object-object and object-environment rows are cheap, and a
                 # resting object touches its surface: no active set for them.
                 active_fraction=ACTIVE_FRACTION if active_set else None,
