@@ -259,7 +259,8 @@ def _accumulations(problem, k, penalty, grad0, hess0):
 
     def reference(x, violated):
         return _active_set_terms(
-            family.residual, "inequality", weight, family.linearize, _active_capacity(family), run, violated,
+            family.residual, "inequality", weight, family.linearize, _active_capacity(family) or family.instances, run,
+            violated,
             x, penalty, idx, params, grad0, hess0, target, keep,
         )  # fmt: skip
 
@@ -271,15 +272,15 @@ def _accumulations(problem, k, penalty, grad0, hess0):
 
 
 def test_native_linearization_equals_the_jax_linearization(monkeypatch):
-    """Every wall.yaml collision family's active-set linearization, at points with many rows violated.
+    """Every wall.yaml collision family's linearization, at points with many rows violated.
 
     The native call (``batch_accumulate``) against the JAX path
-    (``_active_set_terms`` over ``linearize``): the cubic penalty's cost,
-    ``J^T r``, ``J^T J`` and the largest violation, added to a gradient and
-    ``J^T J`` that are not zero. The rows violated there cover every kernel
-    but box-floor (no robot box of wall.yaml is paired with the floor: the
-    Kinova's platform stands on it) and the hand's switched rows between 0
-    and 1, whose Jacobian includes the switch's derivative.
+    (``_active_set_terms`` over ``linearize``; every instance for the
+    families outside the active set, the block's against the environment):
+    the cubic penalty's cost, ``J^T r``, ``J^T J`` and the largest
+    violation, added to a gradient and ``J^T J`` that are not zero. The
+    rows violated there cover every kernel and the hand's switched rows
+    between 0 and 1, whose Jacobian includes the switch's derivative.
     """
     monkeypatch.setenv("DTAMP_NATIVE", "on")
     scene = dtamp.load_scene(REPO / "scenes" / "paper" / "wall.yaml")
@@ -294,9 +295,10 @@ def test_native_linearization_equals_the_jax_linearization(monkeypatch):
     hess0 = jnp.asarray(rng.normal(size=problem.hessian_nnz + 1))
     covered: dict[int, int] = {}
     switched_rows = instances = 0
-    active = [k for k, f in enumerate(problem.families) if f.active_fraction]
-    assert active and all(problem.families[k].batch_accumulate is not None for k in active)
-    for k in active:
+    collision = [k for k, f in enumerate(problem.families) if f.name.endswith("collision")]
+    assert all(problem.families[k].batch_accumulate is not None for k in collision)
+    assert any(not problem.families[k].active_fraction for k in collision)
+    for k in collision:
         family, (idx, params, _) = problem.families[k], problem._data[k]
         spec = family.linearize.__self__  # type: ignore[union-attr]
         *_, pairs, _, rows = spec.native_linearization_inputs()
@@ -309,7 +311,8 @@ def test_native_linearization_equals_the_jax_linearization(monkeypatch):
         for x in points:
             x = jnp.asarray(x)
             value = np.asarray(values(x[idx], params)[0])
-            violated = jnp.asarray(np.any(value < 0, axis=1))
+            # The cost's violated instances; outside the active set, every instance.
+            violated = jnp.asarray(np.any(value < 0, axis=1) if family.active_fraction else np.ones(len(value), bool))
             (cost, grad, hess, worst), (got_cost, got_grad, got_hess, got_worst) = (
                 jax.tree_util.tree_map(np.asarray, f(x, violated)) for f in (reference, native)
             )
@@ -317,7 +320,7 @@ def test_native_linearization_equals_the_jax_linearization(monkeypatch):
             np.testing.assert_allclose(got_worst, worst, rtol=1e-12)
             # Where an instance is violated, the family adds to the gradient.
             assert (np.max(np.abs(grad - grad0)) > 1.0) == bool(cost > 0.0)
-            instances += int(np.sum(violated))
+            instances += int(np.sum(violated)) if family.active_fraction else 0
             np.testing.assert_allclose(got_grad, grad, rtol=0, atol=1e-9 * np.max(np.abs(grad)))
             np.testing.assert_allclose(got_hess, hess, rtol=0, atol=1e-9 * np.max(np.abs(hess)))
             rows_violated = value < 0
@@ -326,7 +329,7 @@ def test_native_linearization_equals_the_jax_linearization(monkeypatch):
             if spec.switch_weights:
                 switched = rows_violated[:, spec.pairs.switched]
                 switched_rows += int(switched.sum())
-    assert all(covered.get(k, 0) > 0 for k in range(4)), covered
+    assert all(covered.get(k, 0) > 0 for k in range(5)), covered
     assert switched_rows > 0
     assert instances > 400
 
