@@ -232,6 +232,48 @@ def test_native_pair_gradients_equal_the_jax_gradients(kernel):
     assert (values < -0.01).sum() > 10
 
 
+@pytest.mark.parametrize("kernel", ["bb", "bf"])
+def test_native_box_gradients_on_their_kinks(kernel):
+    """Boxes axis-aligned with each other or lying flat: the JAX path's one-sided derivative of |x| at 0.
+
+    There ``|axis . column|`` (box-box) and ``|R^T n|`` (box-floor) are exactly
+    0, where JAX differentiates ``|x|`` as 1 and ``sign(0)`` would give 0; a
+    block resting on a table, or a platform square to a wall, sits there.
+    """
+    from dtamp import _collision_native_jacobian as native
+
+    rng = np.random.default_rng(11)
+    count = 60
+    # Signed permutation matrices: rotations by multiples of 90 degrees.
+    turns = []
+    for _ in range(count):
+        matrix = np.eye(3)[rng.permutation(3)] * rng.choice([-1.0, 1.0], 3)
+        turns.append(matrix * np.linalg.det(matrix))
+    turns = np.array(turns).reshape(count, 9)
+    if kernel == "bb":
+        half = rng.uniform(0.02, 0.3, (count, 6))
+        # Centres about touching, apart along one axis: penetrating and separate.
+        offset = np.zeros((count, 3))
+        offset[np.arange(count), rng.integers(0, 3, count)] = rng.uniform(-0.6, 0.6, count)
+        centre = rng.normal(size=(count, 3)) * 0.2
+        geometry = np.concatenate([np.tile(np.eye(3).reshape(9), (count, 1)), centre, turns, centre + offset], axis=1)
+        constants = half
+    else:
+        half = rng.uniform(0.02, 0.3, (count, 3))
+        geometry = np.concatenate(
+            [turns, rng.normal(size=(count, 2)) * 0.2, rng.uniform(-0.3, 0.3, (count, 1))], axis=1
+        )
+        constants = np.c_[half, np.zeros(count)]
+    values, reference = _jax_pair_gradients(kernel, geometry, constants)
+    gradient_of = native._bb_gradient if kernel == "bb" else native._bf_gradient
+    out = np.empty(24)
+    for v, c, value, grad in zip(geometry, constants, values, reference, strict=True):
+        got = gradient_of(np.ascontiguousarray(v), np.ascontiguousarray(c), out)
+        assert got == pytest.approx(value, abs=1e-13)
+        np.testing.assert_allclose(out[: geometry.shape[1]], grad, rtol=0, atol=1e-10)
+    assert (values < 0).sum() > 5 and (values > 0).sum() > 5
+
+
 def test_native_object_geometry_jacobian_equals_autodiff():
     """Rodrigues' formula and its derivative, on both sides of the small-angle branch."""
     from dtamp import _collision_native_jacobian as native
@@ -259,8 +301,7 @@ def _accumulations(problem, k, penalty, grad0, hess0):
 
     def reference(x, violated):
         return _active_set_terms(
-            family.residual, "inequality", weight, family.linearize, _active_capacity(family) or family.instances, run,
-            violated,
+            family.residual, "inequality", weight, family.linearize, _active_capacity(family), run, violated,
             x, penalty, idx, params, grad0, hess0, target, keep,
         )  # fmt: skip
 
@@ -272,15 +313,15 @@ def _accumulations(problem, k, penalty, grad0, hess0):
 
 
 def test_native_linearization_equals_the_jax_linearization(monkeypatch):
-    """Every wall.yaml collision family's linearization, at points with many rows violated.
+    """Every wall.yaml collision family's active-set linearization, at points with many rows violated.
 
     The native call (``batch_accumulate``) against the JAX path
-    (``_active_set_terms`` over ``linearize``; every instance for the
-    families outside the active set, the block's against the environment):
-    the cubic penalty's cost, ``J^T r``, ``J^T J`` and the largest
-    violation, added to a gradient and ``J^T J`` that are not zero. The
-    rows violated there cover every kernel and the hand's switched rows
-    between 0 and 1, whose Jacobian includes the switch's derivative.
+    (``_active_set_terms`` over ``linearize``): the cubic penalty's cost,
+    ``J^T r``, ``J^T J`` and the largest violation, added to a gradient and
+    ``J^T J`` that are not zero. The rows violated there cover every kernel
+    but box-floor (no robot box of wall.yaml is paired with the floor: the
+    Kinova's platform stands on it) and the hand's switched rows between 0
+    and 1, whose Jacobian includes the switch's derivative.
     """
     monkeypatch.setenv("DTAMP_NATIVE", "on")
     scene = dtamp.load_scene(REPO / "scenes" / "paper" / "wall.yaml")
@@ -295,10 +336,9 @@ def test_native_linearization_equals_the_jax_linearization(monkeypatch):
     hess0 = jnp.asarray(rng.normal(size=problem.hessian_nnz + 1))
     covered: dict[int, int] = {}
     switched_rows = instances = 0
-    collision = [k for k, f in enumerate(problem.families) if f.name.endswith("collision")]
-    assert all(problem.families[k].batch_accumulate is not None for k in collision)
-    assert any(not problem.families[k].active_fraction for k in collision)
-    for k in collision:
+    active = [k for k, f in enumerate(problem.families) if f.active_fraction]
+    assert active and all(problem.families[k].batch_accumulate is not None for k in active)
+    for k in active:
         family, (idx, params, _) = problem.families[k], problem._data[k]
         spec = family.linearize.__self__  # type: ignore[union-attr]
         *_, pairs, _, rows = spec.native_linearization_inputs()
@@ -311,8 +351,7 @@ def test_native_linearization_equals_the_jax_linearization(monkeypatch):
         for x in points:
             x = jnp.asarray(x)
             value = np.asarray(values(x[idx], params)[0])
-            # The cost's violated instances; outside the active set, every instance.
-            violated = jnp.asarray(np.any(value < 0, axis=1) if family.active_fraction else np.ones(len(value), bool))
+            violated = jnp.asarray(np.any(value < 0, axis=1))
             (cost, grad, hess, worst), (got_cost, got_grad, got_hess, got_worst) = (
                 jax.tree_util.tree_map(np.asarray, f(x, violated)) for f in (reference, native)
             )
@@ -320,7 +359,7 @@ def test_native_linearization_equals_the_jax_linearization(monkeypatch):
             np.testing.assert_allclose(got_worst, worst, rtol=1e-12)
             # Where an instance is violated, the family adds to the gradient.
             assert (np.max(np.abs(grad - grad0)) > 1.0) == bool(cost > 0.0)
-            instances += int(np.sum(violated)) if family.active_fraction else 0
+            instances += int(np.sum(violated))
             np.testing.assert_allclose(got_grad, grad, rtol=0, atol=1e-9 * np.max(np.abs(grad)))
             np.testing.assert_allclose(got_hess, hess, rtol=0, atol=1e-9 * np.max(np.abs(hess)))
             rows_violated = value < 0
@@ -329,7 +368,7 @@ def test_native_linearization_equals_the_jax_linearization(monkeypatch):
             if spec.switch_weights:
                 switched = rows_violated[:, spec.pairs.switched]
                 switched_rows += int(switched.sum())
-    assert all(covered.get(k, 0) > 0 for k in range(5)), covered
+    assert all(covered.get(k, 0) > 0 for k in range(4)), covered
     assert switched_rows > 0
     assert instances > 400
 

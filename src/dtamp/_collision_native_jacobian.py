@@ -108,6 +108,17 @@ _READS = (12, 18, 24, 6, 12)
 # -- pair gradients ----------------------------------------------------
 
 
+@njit(cache=True, inline="always")
+def _abs_slope(x):
+    """The derivative JAX gives ``|x|``: 1 at 0 (either sign), not ``sign(0) = 0``.
+
+    A block lying flat, or axis-aligned with an obstacle, has rows on that
+    kink (``|R^T n|`` and the separating axes' projections); the JAX path
+    takes this one-sided derivative there, and so must its native twin.
+    """
+    return 1.0 if x >= 0.0 else -1.0
+
+
 @njit(cache=True)
 def _cc_gradient(v, c, g):
     """Capsule-capsule distance and its gradient over v = a1, b1, a2, b2 (dtamp.terms.collision._cc_gradient)."""
@@ -139,7 +150,7 @@ def _box_gradient(l0, l1, l2, h0, h1, h2, out):
                 ties += 1
         for i in range(3):
             if q[i] == top:
-                out[i] += np.sign(local[i]) / ties
+                out[i] += _abs_slope(local[i]) / ties
 
 
 @njit(cache=True)
@@ -245,7 +256,7 @@ def _bb_gradient(v, c, g):
             continue
         weight = math.exp(gaps[k] / tau - top) / total
         a = axes[k]
-        sign = np.sign(a[0] * off[0] + a[1] * off[1] + a[2] * off[2])
+        sign = _abs_slope(a[0] * off[0] + a[1] * off[1] + a[2] * off[2])
         for i in range(3):
             ga[i] = sign * off[i]
             g[21 + i] += weight * sign * a[i]
@@ -253,7 +264,7 @@ def _bb_gradient(v, c, g):
         for box, base in ((0, 0), (1, 12)):
             for m in range(3):
                 col0, col1, col2 = v[base + m], v[base + 3 + m], v[base + 6 + m]
-                sm = np.sign(a[0] * col0 + a[1] * col1 + a[2] * col2) * c[3 * box + m]
+                sm = _abs_slope(a[0] * col0 + a[1] * col1 + a[2] * col2) * c[3 * box + m]
                 ga[0] -= sm * col0
                 ga[1] -= sm * col1
                 ga[2] -= sm * col2
@@ -288,7 +299,7 @@ def _bf_gradient(v, c, g):
         g[k] = 0.0
     g[11] = 1.0
     for m in range(3):
-        g[6 + m] = -c[m] * np.sign(v[6 + m])
+        g[6 + m] = -c[m] * _abs_slope(v[6 + m])
     return _bf(v, c)
 
 

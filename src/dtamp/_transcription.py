@@ -127,11 +127,10 @@ class ResidualFamily:
     #: its gradient or J^T J.
     active_fraction: float | None = None
     #: Optional ``batch_accumulate(x, indices, params, violated, scale, grad,
-    #: hess, targets, keep, run) -> (cost, grad, hess, worst)`` for an
-    #: inequality family: its whole linearization in one call, in place of
-    #: differentiating its (violated) instances in JAX. For each instance
-    #: with ``violated`` (the cost's violated instances with an active set,
-    #: every instance without), the rows of ``linearize`` below zero
+    #: hess, targets, keep, run) -> (cost, grad, hess, worst)``: the whole
+    #: active-set linearization of the family in one call, in place of
+    #: differentiating its violated instances chunk by chunk. For each
+    #: instance with ``violated``, the rows of ``linearize`` below zero
     #: enter the cubic penalty (``r = scale v^1.5``): the cost ``sum r^2``,
     #: ``J^T r`` scatter-added into ``grad`` at the instance's ``indices``
     #: and the entries ``keep`` (flat, of its L x L block) of ``J^T J``
@@ -1105,19 +1104,16 @@ def _linearize_impl(spec, keeps, x, penalty, data, scatter, violated, size, nnz)
     for (residual, kind, mode, capacity, run, _, accumulate), keep, (idx, params, weight), (run_idx, target) in zip(
         spec, keeps, data, scatter, strict=True
     ):
-        if accumulate is not None:
-            # The violated instances; a family outside the active set: every instance.
-            taken = next(masks) if capacity else jnp.ones(idx.shape[0], bool)
-            scale = jnp.sqrt(weight * penalty[1])
-            part, grad, hess, violation = accumulate(x, idx, params, taken, scale, grad, hess, target, keep, run)
-            cost = cost + part
-            raw.append(violation)
-            continue
         if capacity:
-            part, grad, hess, violation = _active_set_terms(
-                residual, kind, weight, mode, capacity, run, next(masks), x, penalty, idx, params, grad, hess,
-                target, keep,
-            )  # fmt: skip
+            violated = next(masks)
+            if accumulate is not None:
+                scale = jnp.sqrt(weight * penalty[1])
+                part, grad, hess, violation = accumulate(x, idx, params, violated, scale, grad, hess, target, keep, run)
+            else:
+                part, grad, hess, violation = _active_set_terms(
+                    residual, kind, weight, mode, capacity, run, violated, x, penalty, idx, params, grad, hess,
+                    target, keep,
+                )  # fmt: skip
             cost = cost + part
             raw.append(violation)
             continue

@@ -946,10 +946,9 @@ class _Builder:
                 ),
                 linearize=spec.linearize,
                 # The broad phase and the batched kernels (a resting object
-                # touches its surface: nothing to cull, and its rows are few;
-                # the native loops are faster all the same).
-                batch_residual=spec.batch_value if active_set or spec.native else None,
-                batch_accumulate=spec.batch_accumulate if spec.native else None,
+                # touches its surface: nothing to cull, and its rows are few).
+                batch_residual=spec.batch_value if active_set else None,
+                batch_accumulate=spec.batch_accumulate if active_set and spec.native else None,
                 # Object-object and object-environment rows are cheap, and a
                 # resting object touches its surface: no active set for them.
                 active_fraction=ACTIVE_FRACTION if active_set else None,
