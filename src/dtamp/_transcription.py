@@ -1105,13 +1105,15 @@ def _linearize_impl(spec, keeps, x, penalty, data, scatter, violated, size, nnz)
         spec, keeps, data, scatter, strict=True
     ):
         if capacity:
-            violated = next(masks)
+            instances = next(masks)  # the violated ones, from the cost evaluation
             if accumulate is not None:
                 scale = jnp.sqrt(weight * penalty[1])
-                part, grad, hess, violation = accumulate(x, idx, params, violated, scale, grad, hess, target, keep, run)
+                part, grad, hess, violation = accumulate(
+                    x, idx, params, instances, scale, grad, hess, target, keep, run
+                )
             else:
                 part, grad, hess, violation = _active_set_terms(
-                    residual, kind, weight, mode, capacity, run, violated, x, penalty, idx, params, grad, hess,
+                    residual, kind, weight, mode, capacity, run, instances, x, penalty, idx, params, grad, hess,
                     target, keep,
                 )  # fmt: skip
             cost = cost + part
