@@ -346,6 +346,18 @@ def _gather(geometry, i, gather, p, v):
         v[k] = geometry[i, gather[p, k]]
 
 
+@njit(cache=True, inline="always")
+def row_into(table, p, out):
+    """Row ``p`` of ``table`` copied into ``out``.
+
+    In a loop over pairs, ``table[p]`` makes a new array view each time,
+    with a reference count taken and dropped: measured as 40% of the
+    capsule-pair loop, whose culled pairs otherwise cost a dozen flops.
+    """
+    for k in range(table.shape[1]):
+        out[k] = table[p, k]
+
+
 @njit(cache=True)
 def cc_bound(v, c, threshold):
     """The capsules' distance bound where it clears ``threshold`` by 1e-6, else -inf.
@@ -394,16 +406,15 @@ def _cc_loop(geometry, gather, constants, settings, out):
             slot[p, side] = found
     reach = np.empty(count)
     for p in range(count):
-        c = constants[p]
-        reach[p] = threshold + 1e-6 + c[0] + c[1] + c[2] + c[3]
+        reach[p] = threshold + 1e-6 + constants[p, 0] + constants[p, 1] + constants[p, 2] + constants[p, 3]
     middle = np.empty((known, 3))
+    c = np.empty(constants.shape[1])
     for i in range(geometry.shape[0]):
         if cull:
             for k in range(known):
                 for j in range(3):
                     middle[k, j] = 0.5 * (geometry[i, ends[k, 0] + j] + geometry[i, ends[k, 1] + j])
         for p in range(count):
-            c = constants[p]
             if cull:
                 # cc_bound, from the shared midpoints (the same operations).
                 first, second = slot[p, 0], slot[p, 1]
@@ -412,10 +423,11 @@ def _cc_loop(geometry, gather, constants, settings, out):
                 m2 = middle[first, 2] - middle[second, 2]
                 squared = m0 * m0 + m1 * m1 + m2 * m2
                 if squared > reach[p] * reach[p]:
-                    lower = math.sqrt(squared) - c[2] - c[3] - c[0] - c[1]
+                    lower = math.sqrt(squared) - constants[p, 2] - constants[p, 3] - constants[p, 0] - constants[p, 1]
                     if lower > threshold + 1e-6:
                         out[i, p] = lower
                         continue
+            row_into(constants, p, c)
             _gather(geometry, i, gather, p, v)
             out[i, p] = _cc(v, c)
 
@@ -425,18 +437,18 @@ def _cf_loop(geometry, gather, constants, out):
     # capsule_halfspace_distance with the upward normal: both ends' heights.
     for i in range(geometry.shape[0]):
         for p in range(gather.shape[0]):
-            c = constants[p]
-            out[i, 2 * p] = geometry[i, gather[p, 2]] - c[1] - c[0]
-            out[i, 2 * p + 1] = geometry[i, gather[p, 5]] - c[1] - c[0]
+            out[i, 2 * p] = geometry[i, gather[p, 2]] - constants[p, 1] - constants[p, 0]
+            out[i, 2 * p + 1] = geometry[i, gather[p, 5]] - constants[p, 1] - constants[p, 0]
 
 
 @njit(cache=True)
 def _bf_loop(geometry, gather, constants, out):
-    v = np.empty(gather.shape[1])
+    v, c = np.empty(gather.shape[1]), np.empty(constants.shape[1])
     for i in range(geometry.shape[0]):
         for p in range(gather.shape[0]):
+            row_into(constants, p, c)
             _gather(geometry, i, gather, p, v)
-            out[i, p] = _bf(v, constants[p])
+            out[i, p] = _bf(v, c)
 
 
 @njit(cache=True)
@@ -444,13 +456,13 @@ def _culled_loop(boxes, geometry, gather, constants, switched, factor, settings,
     # boxes: box-box pairs (else capsule-box); a flag, not a function argument,
     # so that Numba can cache the handlers.
     threshold, cull = settings[0], settings[1] != 0.0
-    v = np.empty(gather.shape[1])
+    v, c = np.empty(gather.shape[1]), np.empty(constants.shape[1])
     for i in range(geometry.shape[0]):
         for p in range(gather.shape[0]):
-            c = constants[p]
             if cull and switched[p] != 0 and factor[i] == 0.0:
                 out[i, p] = threshold
                 continue
+            row_into(constants, p, c)
             _gather(geometry, i, gather, p, v)
             if cull:
                 lower = _bb_bound(v, c) if boxes else _cb_bound(v, c)

@@ -91,6 +91,7 @@ from dtamp._collision_native import (
     forward,
     hermite_weights,
     primitives,
+    row_into,
 )
 from dtamp._native import data_address, float64_matrix, float64_vector, int32_matrix, int32_vector, not_executing
 
@@ -461,7 +462,7 @@ def _accumulation_loop(
     rot, pos = np.empty((frames, 3, 3)), np.empty((frames, 3))
     axes, origins = np.empty((frames, 3)), np.empty((frames, 3))
     step, turn, tmp = np.empty((3, 3)), np.empty((3, 3)), np.empty((3, 3))
-    v, pair_grad = np.empty(24), np.empty(24)
+    v, pair_grad, con = np.empty(24), np.empty(24), np.empty(constants.shape[1])
     row_grad = np.empty(max(1, reduced))
     normal = np.zeros((max(1, reduced), max(1, reduced)))
     rhs = np.zeros(max(1, reduced))
@@ -502,7 +503,7 @@ def _accumulation_loop(
         any_row = False
         for p in range(pairs.shape[0]):
             kernel, switched = pairs[p, 0], pairs[p, 2] != 0
-            con = constants[p]
+            row_into(constants, p, con)
             count = _READS[kernel]
             if switched and factor == 0.0:
                 continue  # the row is 0: satisfied
