@@ -341,8 +341,8 @@ def test_native_linearization_equals_the_jax_linearization(monkeypatch):
     for k in active:
         family, (idx, params, _) = problem.families[k], problem._data[k]
         spec = family.linearize.__self__  # type: ignore[union-attr]
-        *_, pairs, _, rows = spec.native_linearization_inputs()
-        kernel_of_row = np.zeros(rows, dtype=int)
+        *_, pairs, _ = spec.native_linearization_inputs()
+        kernel_of_row = np.zeros(spec.pairs.switched.shape[0], dtype=int)  # a flag per row
         for kernel, row in pairs[:, :2]:
             kernel_of_row[row : row + (2 if kernel == 3 else 1)] = kernel
 

@@ -503,10 +503,10 @@ def _accumulation_loop(
         any_row = False
         for p in range(pairs.shape[0]):
             kernel, switched = pairs[p, 0], pairs[p, 2] != 0
-            row_into(constants, p, con)
-            count = _READS[kernel]
             if switched and factor == 0.0:
                 continue  # the row is 0: satisfied
+            row_into(constants, p, con)
+            count = _READS[kernel]
             for k in range(count):
                 v[k] = geometry[gather[p, k]]
             row_scale = factor if switched else 1.0

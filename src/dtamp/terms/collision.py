@@ -544,7 +544,6 @@ class _FamilySpec:
             np.array(constants, dtype=float),
             np.array(pairs, dtype=np.int32),
             np.array([self.builder.h, self.margin, float(self.switch_weights)]),
-            row,
         )
 
     def batch_accumulate(
@@ -569,7 +568,7 @@ class _FamilySpec:
         """
         if self._native_inputs is None:
             self._native_inputs = self.native_linearization_inputs()
-        *constant, settings, _rows = self._native_inputs
+        *constant, settings = self._native_inputs
         instances = indices.shape[0]
         robots = [s for s in self.sources if s.kind == "robot"]
         mounts = [p[s.param].reshape(instances, 16) for s in robots]
