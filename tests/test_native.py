@@ -12,7 +12,7 @@ from scipy.spatial.transform import Rotation
 
 import dtamp
 from dtamp import _collision_native, _config
-from dtamp._transcription import _active_capacity, _active_set_terms, initial_guess
+from dtamp._transcription import _accumulate, _active_capacity, _active_set_terms, _family_terms, initial_guess
 from dtamp.terms import collision as collision_terms
 
 REPO = Path(__file__).resolve().parents[1]
@@ -371,6 +371,62 @@ def test_native_linearization_equals_the_jax_linearization(monkeypatch):
     assert all(covered.get(k, 0) > 0 for k in range(4)), covered
     assert switched_rows > 0
     assert instances > 400
+
+
+def test_native_block_sums_equal_the_jax_sums(monkeypatch):
+    """Every wall.yaml family outside the active set: its blocks' J^T r and J^T J, native against XLA.
+
+    At points where the joint limits and bounds are violated in some runs
+    and satisfied in others, so the native loop's sparse rows (a limit reads
+    four of a block's tens of variables), its dense rows and its runs with
+    no nonzero row are all taken; added to a gradient and ``J^T J`` that are
+    not zero.
+    """
+    from dtamp import _block_native
+
+    monkeypatch.setenv("DTAMP_NATIVE", "on")
+    scene = dtamp.load_scene(REPO / "scenes" / "paper" / "wall.yaml")
+    problem = dtamp.build_problem(scene)
+    rng = np.random.default_rng(3)
+    start = initial_guess(problem)
+    penalty = jnp.array([1e3, 1e6])
+    grad0 = jnp.asarray(rng.normal(size=problem.size))
+    hess0 = jnp.asarray(rng.normal(size=problem.hessian_nnz + 1))
+    rows = {"sparse": 0, "dense": 0}
+    empty_runs = families = 0
+    for k, family in enumerate(problem.families):
+        residual, kind, mode, capacity, *_ = problem._spec[k]
+        if capacity:
+            continue
+        families += 1
+        idx, params, weight = jax.tree_util.tree_map(jnp.asarray, problem._data[k])
+        run_idx, target = (jnp.asarray(a) for a in problem._scatter[k])
+        keep = problem._scatter_keep[k]
+        entries = _block_native.lower_entries(keep, family.indices.shape[1])
+
+        @jax.jit
+        def both(
+            x, idx=idx, params=params, weight=weight, run_idx=run_idx, target=target, keep=keep, k=k, entries=entries
+        ):
+            residual, kind, mode = problem._spec[k][:3]
+            terms = _family_terms(residual, kind, weight, mode, x, penalty, idx, params)
+            reference = _accumulate(terms, grad0, hess0, run_idx, target, keep)
+            native = _accumulate(terms, grad0, hess0, run_idx, target, keep, native_entries=entries)
+            return reference, native, terms[2]
+
+        for scale in (0.3, 1.0):
+            x = jnp.asarray(start + scale * rng.normal(size=start.shape))
+            (cost, grad, hess), (got_cost, got_grad, got_hess), jacobian = jax.tree_util.tree_map(np.asarray, both(x))
+            np.testing.assert_allclose(got_cost, cost, rtol=1e-12)
+            np.testing.assert_allclose(got_grad, grad, rtol=0, atol=1e-12 * np.max(np.abs(grad)))
+            np.testing.assert_allclose(got_hess, hess, rtol=0, atol=1e-12 * np.max(np.abs(hess)))
+            block = jacobian.reshape(run_idx.shape[0], -1, family.indices.shape[1])
+            nonzero = np.count_nonzero(block, axis=2)
+            rows["sparse"] += int(np.sum((nonzero > 0) & (4 * nonzero <= block.shape[2])))
+            rows["dense"] += int(np.sum(4 * nonzero > block.shape[2]))
+            empty_runs += int(np.sum(~nonzero.any(axis=1)))
+    assert families > 10
+    assert rows["sparse"] > 0 and rows["dense"] > 0 and empty_runs > 0, (rows, empty_runs)
 
 
 def test_native_kernels_find_the_wall_plan(monkeypatch, tmp_path):

@@ -26,7 +26,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from dtamp import _kernel_cache
+from dtamp import _config, _kernel_cache
 from dtamp._geometry import RESTING_ORIENTATIONS, resting_index, surface_height_params
 from dtamp._lift import lift_amplitude
 from dtamp._packed import PackedTree
@@ -387,6 +387,18 @@ class Problem:
         self._queued: tuple[tuple[float, float], Any, jax.Array] | None = None
         spec, tables, modelled, size, nnz = self._spec, self._tables, self._modelled, self.size, self.hessian_nnz
         keeps = self._scatter_keep
+        # With native kernels the dense blocks' J^T r and J^T J are summed in
+        # one native call per family (dtamp._block_native): per family, its
+        # kept entries' places in the block's lower triangle.
+        blocks = None
+        if _config.native_kernels():
+            from dtamp import _block_native
+
+            _block_native.ensure_registered()
+            blocks = tuple(
+                _block_native.lower_entries(keep, f.indices.shape[1])
+                for f, keep in zip(self.families, keeps, strict=True)
+            )
 
         def linearize_kernel(start, step, searched, penalty, buffers, masks):
             # At start + 2^-k step, k the accepted trial of a line search's
@@ -396,7 +408,7 @@ class Problem:
             data, scatter, _ = packed.unpack(buffers)
             k = jnp.maximum(searched[0], 0.0).astype(jnp.int32)
             x = start + jnp.asarray(LINE_SEARCH_FRACTIONS)[k] * step
-            return _linearize_impl(spec, keeps, x, penalty, data, scatter, masks[0], size, nnz)
+            return _linearize_impl(spec, keeps, x, penalty, data, scatter, masks[0], size, nnz, blocks)
 
         stages = _cost_stages(self.families, tables[1])
 
@@ -990,18 +1002,26 @@ def _scatter_add(operand, indices, updates):
     )
 
 
-def _accumulate(terms, grad, hess, run_idx, target, keep, violated_rows=None):
+def _accumulate(terms, grad, hess, run_idx, target, keep, violated_rows=None, native_entries=None):
     """Add one family's J^T r and J^T J blocks; rows of runs of instances are stacked first.
 
     ``keep``: the block entries scattered (flat positions in L x L, static),
     ``target`` their places in ``hess`` (nnz, its last slot, where a run's
     entry is above the diagonal). ``violated_rows`` ([runs, rows] booleans,
     one instance per run): J^T J sums only these rows (:func:`_violated_row_blocks`).
+    ``native_entries``: sum both in one native call instead, with these
+    places of the kept entries in the block's lower triangle
+    (:mod:`dtamp._block_native`).
     """
     _value, r, jac = terms
     runs, local = run_idx.shape
     r = r.reshape(runs, -1)
     jac = jac.reshape(runs, -1, local)
+    if native_entries is not None and violated_rows is None:
+        from dtamp import _block_native
+
+        grad, hess = _block_native.accumulate(r, jac, run_idx, target, native_entries, grad, hess)
+        return jnp.sum(r * r), grad, hess
     grad = _scatter_add(grad, run_idx, jnp.einsum("im,iml->il", r, jac))
     if violated_rows is None:
         blocks = jnp.einsum("iml,imk->ilk", jac, jac)
@@ -1094,16 +1114,19 @@ def _active_set_terms(
     return cost, grad, hess, worst
 
 
-def _linearize_impl(spec, keeps, x, penalty, data, scatter, violated, size, nnz):
+def _linearize_impl(spec, keeps, x, penalty, data, scatter, violated, size, nnz, blocks=None):
+    """The linearization kernel's vector; ``blocks``: per family, the native sums' entries (:func:`_accumulate`)."""
     cost = jnp.zeros(())
     grad = jnp.zeros(size)
     # One slot more: nnz takes the block entries above the diagonal.
     hess = jnp.zeros(nnz + 1)
     raw = []
     masks = _family_masks(violated, spec, data)
-    for (residual, kind, mode, capacity, run, _, accumulate), keep, (idx, params, weight), (run_idx, target) in zip(
-        spec, keeps, data, scatter, strict=True
-    ):
+    entries = blocks if blocks is not None else (None,) * len(spec)
+    for (residual, kind, mode, capacity, run, _, accumulate), keep, (idx, params, weight), (
+        run_idx,
+        target,
+    ), native in zip(spec, keeps, data, scatter, entries, strict=True):
         if capacity:
             instances = next(masks)  # the violated ones, from the cost evaluation
             if accumulate is not None:
@@ -1120,7 +1143,7 @@ def _linearize_impl(spec, keeps, x, penalty, data, scatter, violated, size, nnz)
             raw.append(violation)
             continue
         terms = _family_terms(residual, kind, weight, mode, x, penalty, idx, params)
-        part, grad, hess = _accumulate(terms, grad, hess, run_idx, target, keep)
+        part, grad, hess = _accumulate(terms, grad, hess, run_idx, target, keep, native_entries=native)
         cost = cost + part
         value = terms[0]
         if kind == "equality":
