@@ -1123,10 +1123,10 @@ def _linearize_impl(spec, keeps, x, penalty, data, scatter, violated, size, nnz,
     raw = []
     masks = _family_masks(violated, spec, data)
     entries = blocks if blocks is not None else (None,) * len(spec)
-    for (residual, kind, mode, capacity, run, _, accumulate), keep, (idx, params, weight), (
-        run_idx,
-        target,
-    ), native in zip(spec, keeps, data, scatter, entries, strict=True):
+    for family, keep, (idx, params, weight), (run_idx, target), native in zip(
+        spec, keeps, data, scatter, entries, strict=True
+    ):
+        residual, kind, mode, capacity, run, _, accumulate = family
         if capacity:
             instances = next(masks)  # the violated ones, from the cost evaluation
             if accumulate is not None:
