@@ -35,7 +35,7 @@ import numpy as np
 from numba import cfunc, njit, types
 
 from dtamp import _native
-from dtamp._native import data_address, float64_matrix, float64_vector, int32_matrix, int32_vector, not_executing
+from dtamp._native import aliased_vector, float64_matrix, int32_matrix, int32_vector, not_executing
 
 __all__ = ["TARGET", "TARGETS", "accumulate", "ensure_registered", "lower_entries"]
 
@@ -151,12 +151,8 @@ def _accumulation_loop(r, jacobian, variables, targets, entries, grad, hess):
 def _handler(frame):
     if not_executing(frame):
         return 0
-    grad, hess = float64_vector(frame, 0, True), float64_vector(frame, 1, True)
-    # Arguments 5 and 6 are aliased to the results; where XLA could not alias them, copy them first.
-    if data_address(frame, 5, False) != data_address(frame, 0, True):
-        grad[:] = float64_vector(frame, 5, False)
-    if data_address(frame, 6, False) != data_address(frame, 1, True):
-        hess[:] = float64_vector(frame, 6, False)
+    # The gradient and J^T J come in as arguments 5 and 6, aliased to the results.
+    grad, hess = aliased_vector(frame, 5, 0), aliased_vector(frame, 6, 1)
     _accumulation_loop(
         float64_matrix(frame, 0, False),
         float64_matrix(frame, 1, False),

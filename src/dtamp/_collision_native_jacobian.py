@@ -93,7 +93,7 @@ from dtamp._collision_native import (
     primitives,
     row_into,
 )
-from dtamp._native import data_address, float64_matrix, float64_vector, int32_matrix, int32_vector, not_executing
+from dtamp._native import aliased_vector, float64_matrix, float64_vector, int32_matrix, int32_vector, not_executing
 
 __all__ = ["LINEARIZATION_TARGET", "accumulation_handler"]
 
@@ -608,13 +608,8 @@ def _reduce(pair_grad, count, gathered, owner, sources, first, dims, geometry_ja
 def accumulation_handler(frame):
     if not_executing(frame):
         return 0
-    grad, hess = float64_vector(frame, 0, True), float64_vector(frame, 1, True)
-    # The gradient and J^T J come in as arguments 19 and 20, aliased to the
-    # results; where XLA could not alias them, copy them over first.
-    if data_address(frame, 19, False) != data_address(frame, 0, True):
-        grad[:] = float64_vector(frame, 19, False)
-    if data_address(frame, 20, False) != data_address(frame, 1, True):
-        hess[:] = float64_vector(frame, 20, False)
+    # The gradient and J^T J come in as arguments 19 and 20, aliased to the results.
+    grad, hess = aliased_vector(frame, 19, 0), aliased_vector(frame, 20, 1)
     _accumulation_loop(
         float64_vector(frame, 0, False),
         int32_matrix(frame, 1),

@@ -31,6 +31,7 @@ from numba.extending import intrinsic
 from numba.np.numpy_support import carray as _carray
 
 __all__ = [
+    "aliased_vector",
     "data_address",
     "float64_matrix",
     "float64_vector",
@@ -123,6 +124,20 @@ def _dim(buffer, k):
 def data_address(frame, k, result):
     """The data pointer of argument (or result) ``k``: an aliased argument and result share it."""
     return word(_buffer(frame, 80 if result else 40, k), 3)
+
+
+@njit(cache=True)
+def aliased_vector(frame, argument, result):
+    """Result ``result`` as a 1-d float64 array that starts as argument ``argument``.
+
+    The two are aliased (``input_output_aliases``), so XLA passes one buffer
+    through and nothing is copied; where it could not alias them, the
+    argument is copied over first.
+    """
+    out = float64_vector(frame, result, True)
+    if data_address(frame, argument, False) != data_address(frame, result, True):
+        out[:] = float64_vector(frame, argument, False)
+    return out
 
 
 @njit(cache=True)
