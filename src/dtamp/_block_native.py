@@ -8,8 +8,10 @@ In XLA that is a batched product of whole blocks, a gather of the kept
 entries and a scatter: at wall.yaml's solution these took about 40% of a
 native linearization (docs/method.md, "The dense blocks' sums, native").
 Here one loop per family does the same sums: the lower triangle only
-(``J^T J`` is symmetric), four rows at a time, added straight to the
-entries' places, with no block kept in between.
+(``J^T J`` is symmetric), a row with at most a quarter of its columns
+nonzero over its nonzeros only (a joint limit or rate reads one joint's
+four Hermite values; a satisfied inequality's row is zero), the other rows
+four at a time, and the kept entries added straight to their places.
 
 The target ``dtamp_block_accumulation`` takes
 
