@@ -117,7 +117,7 @@ def _accumulation_loop(r, jacobian, variables, targets, entries, grad, hess):
         start = i * rows
         lower[:] = 0.0
         dense_rows = 0
-        touched = False
+        touched = False  # some row of the run has a nonzero entry
         for m in range(rows):
             residual = r[i, m]
             row = jacobian[start + m]
@@ -128,13 +128,13 @@ def _accumulation_loop(r, jacobian, variables, targets, entries, grad, hess):
                     nonzero[count] = col
                     count += 1
                     grad[variables[i, col]] += residual * value
+            touched = touched or count > 0
             if 4 * count > width:
                 dense[dense_rows] = start + m
                 dense_rows += 1
                 continue
             # A sparse row (a joint limit or rate reads one joint's four
             # Hermite values of the block's tens): only its nonzero products.
-            touched = touched or count > 0
             for a in range(count):
                 col_a = nonzero[a]
                 value = row[col_a]
@@ -142,7 +142,7 @@ def _accumulation_loop(r, jacobian, variables, targets, entries, grad, hess):
                 for b in range(a + 1):
                     lower[base + nonzero[b]] += value * row[nonzero[b]]
         _add_rows(lower, jacobian, dense, dense_rows, width)
-        if dense_rows == 0 and not touched:
+        if not touched:
             continue  # no nonzero row: nothing to add (a satisfied inequality's run)
         place = targets[i]
         for p in range(entries.size):
