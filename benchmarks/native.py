@@ -1,4 +1,4 @@
-"""Native collision kernels (``DTAMP_NATIVE=on``) against the JAX code, in one process.
+"""Native kernels (the default, ``DTAMP_NATIVE=on``) against the JAX code (``DTAMP_NATIVE=off``).
 
 For each scene, two problems are built and compiled, one with the native
 kernels and one without (``DTAMP_NATIVE`` is read when a problem is built).
@@ -10,10 +10,12 @@ evaluation's mean over 20 calls at the initial guess and at the solution,
 and one steady solve each. The machine's speed swings within minutes, so
 the per-round ratio of the two solves is the figure to read.
 
-Also timed, in fresh processes, with the caches filled: importing dtamp and
-loading the native kernels (``--process``).
+Instead, ``--process`` times whole processes (import dtamp, load the
+scene, solve it once: one command-line solve), native and JAX alternately,
+with the caches filled by one untimed process each; ``--fresh`` times one
+process each with empty JAX and Numba caches (a machine's first solve).
 
-Run by hand, not in CI: ``python benchmarks/native.py [SCENE ...] [--rounds N] [--process]``.
+Run by hand, not in CI: ``python benchmarks/native.py [SCENE ...] [--rounds N] [--process | --fresh]``.
 Prints only.
 """
 
@@ -78,33 +80,64 @@ def compare(path: str, rounds: int) -> None:
     print(f"  native / JAX per round: {' '.join(f'{r:.3f}' for r in ratios)}; median {statistics.median(ratios):.3f}")
 
 
-_IMPORT = "import time; t = time.perf_counter(); import dtamp; {extra}; print(time.perf_counter() - t)"
+_PROCESS = (
+    "import time; t = time.perf_counter(); import dtamp; "
+    "r = dtamp.solve(dtamp.load_scene({path!r})); print(time.perf_counter() - t, r.report.status)"
+)
 
 
-def process_times(repeat: int = 3) -> None:
-    """Seconds to import dtamp, with and without loading the native kernels (fresh processes)."""
-    extra = {
-        "dtamp only": "pass",
-        "with the native kernels": "from dtamp import _collision_native; _collision_native.ensure_registered()",
-    }
-    for _ in range(repeat):
-        for name, code in extra.items():
-            out = subprocess.run(
-                [sys.executable, "-c", _IMPORT.format(extra=code)], capture_output=True, text=True, check=True
-            )
-            print(f"  import, {name}: {float(out.stdout):.2f} s")
+def process_seconds(path: str, flag: str, caches: str | None) -> float:
+    """One process's seconds to import dtamp and solve ``path`` once (``DTAMP_NATIVE=flag``).
+
+    ``caches``: a folder for empty JAX and Numba caches, emptied first; None: the usual caches.
+    """
+    env = dict(os.environ, DTAMP_NATIVE=flag)
+    if caches is not None:
+        subprocess.run(["rm", "-rf", f"{caches}/jax", f"{caches}/numba"], check=True)
+        env.update(DTAMP_CACHE_DIR=f"{caches}/jax", NUMBA_CACHE_DIR=f"{caches}/numba")
+    code = _PROCESS.format(path=str(ROOT / path))
+    out = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True)
+    if out.returncode != 0:
+        raise SystemExit(f"{path} (DTAMP_NATIVE={flag}) failed:\n{out.stderr[-2000:]}")
+    return float(out.stdout.split()[-2])
+
+
+def process_times(paths: list[str], repeat: int, fresh: bool) -> None:
+    """Seconds a fresh process takes to import dtamp and solve each scene once, native and JAX.
+
+    With ``fresh``, every process starts with empty JAX and Numba caches (a
+    machine's first solve); otherwise it uses the usual caches, filled by
+    one untimed process per setting first (every later command-line solve).
+    """
+    import tempfile
+
+    with tempfile.TemporaryDirectory() as folder:
+        caches = folder if fresh else None
+        for path in paths:
+            times: dict[str, list[float]] = {"on": [], "off": []}
+            if not fresh:
+                for flag in times:
+                    process_seconds(path, flag, None)
+            for _ in range(repeat):
+                for flag in times:
+                    times[flag].append(process_seconds(path, flag, caches))
+            state = "empty caches" if fresh else "caches filled"
+            for flag, name in (("on", "native"), ("off", "JAX")):
+                print(f"  {path}, {state}, {name}: process " + ", ".join(f"{t:.2f}" for t in times[flag]) + " s")
 
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("scenes", nargs="*", default=DEFAULT)
     parser.add_argument("--rounds", type=int, default=6)
-    parser.add_argument("--process", action="store_true", help="also time importing and loading the kernels")
+    parser.add_argument("--process", action="store_true", help="time whole processes instead, caches filled")
+    parser.add_argument("--fresh", action="store_true", help="time whole processes instead, caches empty")
     args = parser.parse_args()
+    if args.process or args.fresh:
+        process_times(args.scenes, repeat=1 if args.fresh else args.rounds, fresh=args.fresh)
+        return
     for path in args.scenes:
         compare(path, args.rounds)
-    if args.process:
-        process_times()
 
 
 if __name__ == "__main__":

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import warnings
 from pathlib import Path
 
 import jax
@@ -152,19 +153,39 @@ def test_native_cost_equals_the_jax_cost(monkeypatch):
     assert reference[4]["environment_collision"] > 0
 
 
-def test_native_kernels_are_opt_in(monkeypatch):
-    monkeypatch.delenv("DTAMP_NATIVE", raising=False)
-    assert not _config.native_kernels()
-    monkeypatch.setenv("DTAMP_NATIVE", "off")
-    assert not _config.native_kernels()
-    monkeypatch.setenv("DTAMP_NATIVE", "on")
-    assert _config.native_kernels() == (jax.default_backend() == "cpu")
-    # Asked for without Numba: a warning, and the JAX code.
+def test_native_kernels_are_the_default_on_the_cpu(monkeypatch):
+    cpu = jax.default_backend() == "cpu"
+    monkeypatch.setattr(_config, "_WARNED", set())
+    for value in (None, "", "auto", " On ", "1"):
+        if value is None:
+            monkeypatch.delenv("DTAMP_NATIVE", raising=False)
+        else:
+            monkeypatch.setenv("DTAMP_NATIVE", value)
+        assert _config.native_kernels() == cpu
+    for value in ("off", "0", "false", "no"):
+        monkeypatch.setenv("DTAMP_NATIVE", value)
+        assert not _config.native_kernels()
+    monkeypatch.setenv("DTAMP_NATIVE", "sometimes")
+    with pytest.warns(RuntimeWarning, match="DTAMP_NATIVE='sometimes'"):
+        assert _config.native_kernels() == cpu
+
+
+def test_without_numba_the_jax_code_runs(monkeypatch):
     real = _config.importlib.util.find_spec
     monkeypatch.setattr(_config.importlib.util, "find_spec", lambda name: None if name == "numba" else real(name))
     monkeypatch.setattr(_config, "_WARNED", set())
-    with pytest.warns(RuntimeWarning, match="Numba is not installed"):
-        assert not _config.native_kernels()
+    _config._numba_problem.cache_clear()
+    try:
+        # By default silently; asked for, with a warning.
+        monkeypatch.delenv("DTAMP_NATIVE", raising=False)
+        with warnings.catch_warnings():
+            warnings.simplefilter("error")
+            assert not _config.native_kernels()
+        monkeypatch.setenv("DTAMP_NATIVE", "on")
+        with pytest.warns(RuntimeWarning, match="Numba not installed"):
+            assert not _config.native_kernels()
+    finally:
+        _config._numba_problem.cache_clear()
 
 
 def _jax_pair_gradients(kernel: str, geometry: np.ndarray, constants: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

@@ -36,6 +36,7 @@ not started yet.
 from __future__ import annotations
 
 import contextlib
+import functools
 import importlib.util
 import os
 import warnings
@@ -62,29 +63,49 @@ def cache_dir() -> Path | None:
 
 
 def native_kernels() -> bool:
-    """Whether the solver's kernels call dtamp's native collision kernels (:mod:`dtamp._native`).
+    """Whether the solver's kernels call dtamp's native CPU kernels (:mod:`dtamp._native`).
 
-    Opt-in: ``DTAMP_NATIVE=on`` (or ``1``, ``true``, ``yes``), on the CPU
-    backend, with Numba installed (``pip install "dtamp[native]"``). They
-    make a steady cost evaluation and linearization faster, but each process
-    that builds a problem with collisions pays 0.45-0.7 s to import Numba
-    and load them (docs/method.md, "Native collision kernels"). Asked for without Numba,
-    a warning says so and the JAX code runs; on other backends the JAX code
-    runs silently. Either way the costs are the same.
+    By default (``DTAMP_NATIVE`` unset, empty or ``auto``) they do, on the
+    CPU backend, wherever Numba imports (a dependency of dtamp; wheels for
+    Linux, macOS and Windows): a steady solve, a process with its caches
+    warm and a machine's first solve were all measured faster with them
+    (docs/method.md, "Native kernels by default"). ``DTAMP_NATIVE=off`` (or
+    ``0``, ``false``, ``no``) runs the JAX code, which stays the reference
+    the native kernels are tested against, and which other backends run
+    anyway. ``DTAMP_NATIVE=on`` (or ``1``, ``true``, ``yes``) asks for them
+    explicitly: without Numba a warning says so and the JAX code runs.
+    Either way the costs are the same. Any other value warns, naming the
+    variable, and counts as ``auto``.
     """
-    if os.environ.get("DTAMP_NATIVE", "").strip().lower() not in ("on", "1", "true", "yes"):
+    value = os.environ.get("DTAMP_NATIVE", "").strip().lower()
+    if value in _OFF:
         return False
+    if value not in _ON and value not in ("", "auto"):
+        _warn_once(f"DTAMP_NATIVE={value!r}: expected auto, on or off; using auto")
     if jax.default_backend() != "cpu":
         return False
-    if importlib.util.find_spec("numba") is None:
-        _warn_once(
-            "DTAMP_NATIVE is set but Numba is not installed (pip install 'dtamp[native]'): "
-            "the collision kernels run in JAX"
-        )
+    problem = _numba_problem()
+    if problem is not None:
+        if value in _ON or problem != "not installed":
+            _warn_once(f"DTAMP_NATIVE: Numba {problem}: the solver's kernels run in JAX")
         return False
     return True
 
 
+@functools.cache
+def _numba_problem() -> str | None:
+    """Why Numba cannot serve the native kernels (not installed, or failing to import), or None."""
+    if importlib.util.find_spec("numba") is None:
+        return "not installed"
+    try:
+        import numba  # noqa: F401
+    except Exception as exc:  # a broken install must not stop a solve that can run in JAX
+        return f"does not import ({type(exc).__name__}: {exc})"
+    return None
+
+
+_ON = ("on", "1", "true", "yes")
+_OFF = ("off", "0", "false", "no", "none")
 _WARNED: set[str] = set()
 
 

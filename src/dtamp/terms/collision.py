@@ -52,7 +52,7 @@ not through ``vmap``, and each robot's world geometry comes from one table
 per robot model (:meth:`_Builder.robot_table`), computed once per cost
 evaluation for all the families that read it.
 
-With native kernels (``DTAMP_NATIVE=on``, :func:`dtamp._config.native_kernels`)
+With native kernels (the default on the CPU, :func:`dtamp._config.native_kernels`)
 the values, the tables and the active-set linearization
 (:meth:`_FamilySpec.batch_accumulate`) run as Numba loops inside the same
 XLA programs (:mod:`dtamp._collision_native`,
