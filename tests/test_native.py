@@ -188,6 +188,30 @@ def test_without_numba_the_jax_code_runs(monkeypatch):
         _config._numba_problem.cache_clear()
 
 
+def test_first_compilation_is_announced_once(monkeypatch, tmp_path, capsys):
+    """The command line says when the native kernels are about to be compiled, until they have been."""
+    from dtamp import cli
+
+    monkeypatch.setenv("DTAMP_CACHE_DIR", str(tmp_path / "cache"))
+    monkeypatch.delenv("DTAMP_NATIVE", raising=False)
+    scene = dtamp.load_scene(REPO / "scenes" / "paper" / "wall.yaml")
+    assert scene.collision.enabled
+    assert not _config.native_compiled("blocks") and not _config.native_compiled("collisions")
+    cli._announce_native_compilation(scene)
+    assert ("compiling the native kernels" in capsys.readouterr().err) == _config.native_kernels()
+    _config.record_native_compiled("blocks")
+    assert _config.native_compiled("blocks") and not _config.native_compiled("collisions")
+    _config.record_native_compiled("collisions")
+    cli._announce_native_compilation(scene)
+    assert "compiling the native kernels" not in capsys.readouterr().err
+    # Numba's cache elsewhere: compiled again.
+    monkeypatch.setenv("NUMBA_CACHE_DIR", str(tmp_path / "numba"))
+    assert not _config.native_compiled("blocks")
+    # Nothing is recorded without dtamp's cache, and nothing announced.
+    monkeypatch.setenv("DTAMP_CACHE_DIR", "off")
+    assert _config.native_compiled("collisions")
+
+
 def _jax_pair_gradients(kernel: str, geometry: np.ndarray, constants: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Values [N] and gradients [N, k] of one kernel's pairs as the JAX linearization computes them."""
     if kernel == "cc":

@@ -36,7 +36,7 @@ import jax.numpy as jnp
 import numpy as np
 from numba import cfunc, njit, types
 
-from dtamp import _native
+from dtamp import _config, _native
 from dtamp._native import aliased_vector, float64_matrix, int32_matrix, int32_vector, not_executing
 
 __all__ = ["TARGET", "TARGETS", "accumulate", "ensure_registered", "lower_entries"]
@@ -171,3 +171,4 @@ def _handler(frame):
 def ensure_registered() -> None:
     """Compile (or load from Numba's cache) and register the handler, once per process."""
     _native.register(TARGET, _handler)
+    _config.record_native_compiled("blocks")

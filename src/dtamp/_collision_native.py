@@ -41,7 +41,7 @@ import math
 import numpy as np
 from numba import cfunc, njit, types
 
-from dtamp import _native
+from dtamp import _config, _native
 from dtamp._native import float64_matrix, float64_vector, int32_matrix, int32_vector, not_executing
 
 __all__ = [
@@ -106,6 +106,7 @@ def ensure_registered() -> None:
     _native.register(PAIR_TARGET, _pair_handler)
     _native.register(TABLE_TARGET, _table_handler)
     _native.register(LINEARIZATION_TARGET, _collision_native_jacobian.accumulation_handler)
+    _config.record_native_compiled("collisions")
 
 
 _TINY = 1e-12

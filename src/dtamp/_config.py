@@ -104,6 +104,55 @@ def _numba_problem() -> str | None:
     return None
 
 
+#: The modules each group of native kernels compiles (Numba caches each by its source file).
+NATIVE_GROUPS: dict[str, tuple[str, ...]] = {
+    "blocks": ("_native", "_block_native"),
+    "collisions": ("_native", "_collision_native", "_collision_native_jacobian"),
+}
+
+
+def _native_stamp(group: str) -> Path | None:
+    """The file that says Numba's cache holds ``group``'s kernels as their sources are now.
+
+    Named after what Numba's cache depends on: its release, the Python
+    release, ``NUMBA_CACHE_DIR`` and each module's size and modification
+    time. None when dtamp's cache is off (nothing is recorded then).
+    """
+    folder = cache_dir()
+    if folder is None:
+        return None
+    import hashlib
+    import importlib.metadata
+    import sys
+
+    try:
+        parts = [importlib.metadata.version("numba"), sys.version, os.environ.get("NUMBA_CACHE_DIR", "")]
+        here = Path(__file__).parent
+        for module in NATIVE_GROUPS[group]:
+            stat = (here / f"{module}.py").stat()
+            parts.append(f"{module}:{stat.st_size}:{stat.st_mtime_ns}")
+    except (importlib.metadata.PackageNotFoundError, OSError):
+        return None
+    digest = hashlib.sha256("|".join(parts).encode()).hexdigest()[:16]
+    return folder / f"native-{group}-{digest}"
+
+
+def native_compiled(group: str) -> bool:
+    """Whether ``group``'s native kernels were compiled on this machine before (False: about 40 s to
+    compile them all; True also when dtamp's cache is off, where nothing is recorded)."""
+    stamp = _native_stamp(group)
+    return stamp is None or stamp.exists()
+
+
+def record_native_compiled(group: str) -> None:
+    """Record that ``group``'s native kernels are now in Numba's cache (see :func:`native_compiled`)."""
+    stamp = _native_stamp(group)
+    if stamp is not None and not stamp.exists():
+        with contextlib.suppress(OSError):
+            stamp.parent.mkdir(parents=True, exist_ok=True)
+            stamp.touch()
+
+
 _ON = ("on", "1", "true", "yes")
 _OFF = ("off", "0", "false", "no", "none")
 _WARNED: set[str] = set()

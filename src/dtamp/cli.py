@@ -128,6 +128,15 @@ def _load(path: str, overrides=()):
         return None, str(exc)
 
 
+def _announce_native_compilation(scene) -> None:
+    """Say so before the first solve on a machine spends about 40 s compiling the native kernels."""
+    from dtamp import _config
+
+    groups = ["blocks"] + (["collisions"] if scene.collision.enabled else [])
+    if _config.native_kernels() and not all(_config.native_compiled(group) for group in groups):
+        print("compiling the native kernels (once per machine, up to about 40 s)", file=sys.stderr)
+
+
 def _run_solve(
     scene,
     out: Path | None,
@@ -170,6 +179,8 @@ def _run_solve(
     state: dict = {}
 
     live: _LiveView | None = None
+
+    _announce_native_compilation(scene)
 
     def work() -> None:
         nonlocal live
