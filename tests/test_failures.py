@@ -228,7 +228,7 @@ def test_two_processes_write_the_same_result(tmp_path):
 def test_sigint_while_compiling_exits_promptly_with_the_initial_iterate(tmp_path):
     """Ctrl-C during a cold JIT compilation: the initial iterate is written, nothing earlier is lost."""
     out, code, rest = _interrupt_solve(
-        tmp_path, "chain_3.yaml", "compiling", DTAMP_CACHE_DIR=str(tmp_path / "cold-cache")
+        tmp_path, "chain_3.yaml", "compiling (cached", DTAMP_CACHE_DIR=str(tmp_path / "cold-cache")
     )
     assert code == 130, rest
     assert "interrupted before the first iteration" in rest
