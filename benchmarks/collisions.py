@@ -195,7 +195,7 @@ def main() -> None:
     if not overrides and list(scenes) == list(DEFAULT):
         from _common import cpu_model
 
-        from dtamp._config import cpu_pool_threads
+        from dtamp._config import cpu_pool_threads, native_kernels
 
         out = {
             # The day and hour too: this machine's speed swings within a day.
@@ -204,6 +204,8 @@ def main() -> None:
             "cpu": cpu_model(),
             "python": sys.version.split()[0],
             "xla_cpu_threads": cpu_pool_threads(),
+            # DTAMP_NATIVE: the native kernels (the default on the CPU) or the JAX code.
+            "native_kernels": native_kernels(),
             "rows": rows,
         }
         (ROOT / "benchmarks" / "collisions.json").write_text(json.dumps(out, indent=1))
