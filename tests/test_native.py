@@ -170,6 +170,14 @@ def test_native_kernels_are_the_default_on_the_cpu(monkeypatch):
         assert _config.native_kernels() == cpu
 
 
+def test_a_problem_says_which_kernels_it_runs(monkeypatch):
+    scene = dtamp.load_scene(REPO / "scenes" / "paper" / "chain_1.yaml")
+    monkeypatch.setenv("DTAMP_NATIVE", "off")
+    assert dtamp.build_problem(scene).kernels == "jax"
+    monkeypatch.delenv("DTAMP_NATIVE")
+    assert dtamp.build_problem(scene).kernels == ("native" if jax.default_backend() == "cpu" else "jax")
+
+
 def test_without_numba_the_jax_code_runs(monkeypatch):
     real = _config.importlib.util.find_spec
     monkeypatch.setattr(_config.importlib.util, "find_spec", lambda name: None if name == "numba" else real(name))

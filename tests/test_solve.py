@@ -7,6 +7,7 @@ import pytest
 import yourdfpy
 from scipy.spatial.transform import Rotation
 
+from dtamp import _config
 from dtamp.check import check_document, check_result
 from dtamp.cli import sample_check_warnings
 
@@ -26,6 +27,8 @@ def test_chain_plan_has_neighbour_handovers(solved, arms):
     assert result.report.largest_violation <= 1e-3
     data = json.loads((folder / "result.json").read_text())
     assert data["schema"] == "dtamp.result/1" and data["converged"] is True
+    # The kernels that produced it: the native ones by default on the CPU.
+    assert data["solver"]["kernels"] == result.problem.kernels == ("native" if _config.native_kernels() else "jax")
     events = data["events"]
     handovers = [e for e in events if e["type"] == "handover"]
     assert len(handovers) == arms - 1

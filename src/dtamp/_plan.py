@@ -428,6 +428,7 @@ class Result:
                 "tolerance": scene.solver.violation_tolerance,
                 "penalty": list(rep.penalty),
                 "backend": rep.backend,
+                "kernels": rep.kernels,
                 "step_model": rep.step_model,
                 "attempts": [dataclasses.asdict(a) for a in rep.attempts],
                 "history": [dataclasses.asdict(h) for h in rep.history],

@@ -283,6 +283,9 @@ class SolveReport:
     step_model: str = "gauss_newton"
     #: Every run of the main stage, in order (one unless the fallback ran).
     attempts: tuple[Attempt, ...] = ()
+    #: The kernels' code, ``native`` or ``jax`` (``Problem.kernels``): both
+    #: take the same steps up to rounding, which can still move a path.
+    kernels: str = "jax"
 
     @property
     def largest_violation(self) -> float:
@@ -487,6 +490,7 @@ def gauss_newton(
         penalty=(float(mu[0]), float(mu[1])),
         history=history,
         backend=chol.backend,
+        kernels=problem.kernels,
         step_model=settings.step_model if frozen is None else "gauss_newton",
     )
     if frozen is None:

@@ -391,7 +391,10 @@ class Problem:
         # one native call per family (dtamp._block_native): per family, its
         # kept entries' places in the block's lower triangle.
         blocks = None
-        if _config.native_kernels():
+        #: Which code the kernels run: ``"native"`` (dtamp's native CPU
+        #: kernels, :func:`dtamp._config.native_kernels`) or ``"jax"``.
+        self.kernels = "native" if _config.native_kernels() else "jax"
+        if self.kernels == "native":
             from dtamp import _block_native
 
             _block_native.ensure_registered()

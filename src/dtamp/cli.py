@@ -327,6 +327,7 @@ class _LiveView:
                 penalty=(self.scene.penalty.equality, self.scene.penalty.inequality),
                 history=list(self.history),
                 backend="",
+                kernels=self.problem.kernels,
             )
         result = self.Result(self.scene, self.problem, x, report)
         if fast:
@@ -413,6 +414,7 @@ def _interrupted_before_iterating(scene, problem, target: Path | None) -> int:
             penalty=(scene.penalty.equality, scene.penalty.inequality),
             history=[],
             backend="",
+            kernels=problem.kernels,
         )
         path = Result(scene, problem, initial_guess(problem), report).save(target, violations=False)
         print(f"wrote {path}", file=sys.stderr)
