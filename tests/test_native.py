@@ -482,15 +482,21 @@ def test_native_block_sums_equal_the_jax_sums(monkeypatch):
     assert rows["sparse"] > 0 and rows["dense"] > 0 and empty_runs > 0, (rows, empty_runs)
 
 
-def test_native_kernels_find_the_wall_plan(monkeypatch, tmp_path):
-    """V-A with the native kernels (cost and linearization): the UR5 hands the block to the Kinova, check passes."""
+@pytest.mark.parametrize("flag", ["on", "off"])
+def test_both_codes_find_the_wall_plan(monkeypatch, tmp_path, flag):
+    """V-A with the native kernels (the default on the CPU) and with the JAX code (every other
+    backend): the UR5 hands the block to the Kinova, and the check passes."""
     from dtamp.check import check_result
 
-    monkeypatch.setenv("DTAMP_NATIVE", "on")
+    monkeypatch.setenv("DTAMP_NATIVE", flag)
     scene = dtamp.load_scene(REPO / "scenes" / "paper" / "wall.yaml")
     problem = dtamp.build_problem(scene)
-    assert all(f.batch_accumulate is not None for f in problem.families if f.active_fraction)
+    native = flag == "on" and jax.default_backend() == "cpu"
+    assert problem.kernels == ("native" if native else "jax")
+    accumulated = [f.batch_accumulate is not None for f in problem.families if f.active_fraction]
+    assert accumulated and all(a == native for a in accumulated)
     result = dtamp.solve(scene, problem=problem)
+    assert result.report.kernels == problem.kernels
     assert result.converged
     kinds = [(e.type, e.robot or e.source, e.target) for e in result.events]
     assert kinds[0][:2] == ("pick", "ur5")
