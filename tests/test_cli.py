@@ -24,6 +24,9 @@ def test_info_prints_variables_and_families(capsys):
     for name in ("position", "velocity", "resting", "capacity", "joint_limits"):
         assert name in out
     assert "ur5_1" in out and "block" in out
+    from dtamp import _config
+
+    assert f"kernels: {'native' if _config.native_kernels() else 'jax'}" in out
 
 
 def test_demo_command_hands_over(tmp_path):

@@ -113,6 +113,8 @@ def _describe_scene(scene, problem) -> str:
         lines.append(f"  {surface.name:<14} height {surface.height:g} m  {where}")
     lines.append(f"variables: {problem.size}")
     lines.append(f"residual rows: {problem.rows}")
+    other = "DTAMP_NATIVE=off for the JAX code" if problem.kernels == "native" else "DTAMP_NATIVE: see the README"
+    lines.append(f"kernels: {problem.kernels} ({other})")
     lines.append("families:                 kind        instances    rows")
     for name, kind, instances, rows in problem.counts():
         lines.append(f"  {name:<22} {kind:<11} {instances:>9} {rows:>7}")
