@@ -42,12 +42,16 @@ def compare(path: str, rounds: int) -> None:
     scene = dtamp.load_scene(ROOT / path)
     penalty = (scene.penalty.equality, scene.penalty.inequality)
     problems, results = {}, {}
+    previous = os.environ.get("DTAMP_NATIVE")
     for flag in ("on", "off"):
         os.environ["DTAMP_NATIVE"] = flag
         problems[flag] = dtamp.build_problem(scene)
         problems[flag].compile()
         results[flag] = dtamp.solve(scene, problem=problems[flag])
-    os.environ.pop("DTAMP_NATIVE")
+    if previous is None:
+        os.environ.pop("DTAMP_NATIVE")
+    else:
+        os.environ["DTAMP_NATIVE"] = previous
     paths = {flag: (r.report.iterations, r.report.status) for flag, r in results.items()}
     difference = float(np.max(np.abs(results["on"].x - results["off"].x)))
     print(f"{path}: native {paths['on']}, JAX {paths['off']}, final iterates differ by at most {difference:.1e}")
@@ -130,8 +134,9 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("scenes", nargs="*", default=DEFAULT)
     parser.add_argument("--rounds", type=int, default=6)
-    parser.add_argument("--process", action="store_true", help="time whole processes instead, caches filled")
-    parser.add_argument("--fresh", action="store_true", help="time whole processes instead, caches empty")
+    mode = parser.add_mutually_exclusive_group()
+    mode.add_argument("--process", action="store_true", help="time whole processes instead, caches filled")
+    mode.add_argument("--fresh", action="store_true", help="time one whole process each instead, caches empty")
     args = parser.parse_args()
     if args.process or args.fresh:
         process_times(args.scenes, repeat=1 if args.fresh else args.rounds, fresh=args.fresh)

@@ -7,7 +7,10 @@ import signal
 import subprocess
 import sys
 
+import pytest
 import yaml
+
+from dtamp import _config
 
 from .conftest import SCENES
 
@@ -225,11 +228,17 @@ def test_two_processes_write_the_same_result(tmp_path):
     assert outputs[0] == outputs[1]
 
 
-def test_sigint_while_compiling_exits_promptly_with_the_initial_iterate(tmp_path):
-    """Ctrl-C during a cold JIT compilation: the initial iterate is written, nothing earlier is lost."""
-    out, code, rest = _interrupt_solve(
-        tmp_path, "chain_3.yaml", "compiling (cached", DTAMP_CACHE_DIR=str(tmp_path / "cold-cache")
-    )
+@pytest.mark.parametrize("during", ["xla", "numba"])
+def test_sigint_while_compiling_exits_promptly_with_the_initial_iterate(tmp_path, during):
+    """Ctrl-C during a cold JIT compilation (XLA's, or Numba's of the native kernels on a machine's
+    first run, before the problem exists): the initial iterate is written, nothing earlier is lost."""
+    env = {"DTAMP_CACHE_DIR": str(tmp_path / "cold-cache")}
+    if during == "numba":
+        if not _config.native_kernels():
+            pytest.skip("no native kernels here (another backend)")
+        env.update(NUMBA_CACHE_DIR=str(tmp_path / "cold-numba"), DTAMP_NATIVE="on")
+    wait_for = "compiling the native kernels" if during == "numba" else "compiling (cached"
+    out, code, rest = _interrupt_solve(tmp_path, "chain_3.yaml", wait_for, **env)
     assert code == 130, rest
     assert "interrupted before the first iteration" in rest
     assert (out / "result.json").read_text() == EARLIER

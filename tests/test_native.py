@@ -1,4 +1,4 @@
-"""The native (Numba, XLA FFI) collision kernels (``DTAMP_NATIVE=on``) against their JAX reference."""
+"""The native (Numba, XLA FFI) kernels, the default on the CPU, against their JAX reference (``DTAMP_NATIVE=off``)."""
 
 from __future__ import annotations
 
@@ -178,7 +178,30 @@ def test_a_problem_says_which_kernels_it_runs(monkeypatch):
     assert dtamp.build_problem(scene).kernels == ("native" if jax.default_backend() == "cpu" else "jax")
 
 
+def test_without_a_numba_cache_the_jax_code_runs(monkeypatch):
+    """Numba refuses cached functions where it can write no cache: a warning, and the JAX code."""
+    import numba
+
+    if jax.default_backend() != "cpu":
+        pytest.skip("the native kernels are CPU-only")
+
+    def refuse(*args, **kwargs):
+        raise RuntimeError("cannot cache function '_cache_probe': no locator available")
+
+    monkeypatch.setattr(numba, "njit", refuse)
+    monkeypatch.setattr(_config, "_WARNED", set())
+    monkeypatch.delenv("DTAMP_NATIVE", raising=False)
+    _config._numba_problem.cache_clear()
+    try:
+        with pytest.warns(RuntimeWarning, match="cannot cache the kernels"):
+            assert not _config.native_kernels()
+    finally:
+        _config._numba_problem.cache_clear()
+
+
 def test_without_numba_the_jax_code_runs(monkeypatch):
+    if jax.default_backend() != "cpu":
+        pytest.skip("the native kernels are CPU-only")
     real = _config.importlib.util.find_spec
     monkeypatch.setattr(_config.importlib.util, "find_spec", lambda name: None if name == "numba" else real(name))
     monkeypatch.setattr(_config, "_WARNED", set())
@@ -218,6 +241,8 @@ def test_first_compilation_is_announced_once(monkeypatch, tmp_path, capsys):
     # Nothing is recorded without dtamp's cache, and nothing announced.
     monkeypatch.setenv("DTAMP_CACHE_DIR", "off")
     assert _config.native_compiled("collisions")
+    cli._announce_native_compilation(scene)
+    assert "compiling the native kernels" not in capsys.readouterr().err
 
 
 def _jax_pair_gradients(kernel: str, geometry: np.ndarray, constants: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

@@ -70,7 +70,7 @@ def native_kernels() -> bool:
     Linux, macOS and Windows): a steady solve, a process with its caches
     warm and a machine's first solve were all measured faster with them
     (docs/method.md, "Native kernels by default"). ``DTAMP_NATIVE=off`` (or
-    ``0``, ``false``, ``no``) runs the JAX code, which stays the reference
+    ``0``, ``false``, ``no``, ``none``) runs the JAX code, which stays the reference
     the native kernels are tested against, and which other backends run
     anyway. ``DTAMP_NATIVE=on`` (or ``1``, ``true``, ``yes``) asks for them
     explicitly: without Numba a warning says so and the JAX code runs.
@@ -98,10 +98,22 @@ def _numba_problem() -> str | None:
     if importlib.util.find_spec("numba") is None:
         return "not installed"
     try:
-        import numba  # noqa: F401
+        import numba
     except Exception as exc:  # a broken install must not stop a solve that can run in JAX
         return f"does not import ({type(exc).__name__}: {exc})"
+    try:
+        # The kernels are cached functions of this package's modules: Numba
+        # refuses to define one where it finds no cache folder it can write
+        # (this package's folder, NUMBA_CACHE_DIR, the user's cache).
+        numba.njit(cache=True)(_cache_probe)
+    except RuntimeError as exc:
+        return f"cannot cache the kernels ({exc}; set NUMBA_CACHE_DIR to a writable folder)"
     return None
+
+
+def _cache_probe() -> int:
+    """A function defined here, beside the native kernels, to ask Numba whether it can cache them."""
+    return 0
 
 
 #: The modules each group of native kernels compiles (Numba caches each by its source file).
@@ -126,8 +138,9 @@ def _native_stamp(group: str) -> Path | None:
     import sys
 
     try:
-        parts = [importlib.metadata.version("numba"), sys.version, os.environ.get("NUMBA_CACHE_DIR", "")]
         here = Path(__file__).parent
+        # The folder too: two environments with the same release have their own caches.
+        parts = [importlib.metadata.version("numba"), sys.version, os.environ.get("NUMBA_CACHE_DIR", ""), str(here)]
         for module in NATIVE_GROUPS[group]:
             stat = (here / f"{module}.py").stat()
             parts.append(f"{module}:{stat.st_size}:{stat.st_mtime_ns}")
@@ -141,16 +154,20 @@ def native_compiled(group: str) -> bool:
     """Whether ``group``'s native kernels were compiled on this machine before (False: about 40 s to
     compile them all; True also when dtamp's cache is off, where nothing is recorded)."""
     stamp = _native_stamp(group)
-    return stamp is None or stamp.exists()
+    try:
+        return stamp is None or stamp.exists()
+    except OSError:  # a folder that cannot be read: say nothing
+        return True
 
 
 def record_native_compiled(group: str) -> None:
     """Record that ``group``'s native kernels are now in Numba's cache (see :func:`native_compiled`)."""
     stamp = _native_stamp(group)
-    if stamp is not None and not stamp.exists():
-        with contextlib.suppress(OSError):
-            stamp.parent.mkdir(parents=True, exist_ok=True)
-            stamp.touch()
+    if stamp is not None:
+        with contextlib.suppress(OSError):  # a stamp is a courtesy: never fail a solve for it
+            if not stamp.exists():
+                stamp.parent.mkdir(parents=True, exist_ok=True)
+                stamp.touch()
 
 
 _ON = ("on", "1", "true", "yes")

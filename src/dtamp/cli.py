@@ -395,12 +395,21 @@ def _serve_until_interrupted(message: str, stream=None) -> None:
 
 
 def _interrupted_before_iterating(scene, problem, target: Path | None) -> int:
-    """Ctrl-C while compiling: write the initial iterate (the best so far) and leave at once."""
+    """Ctrl-C while compiling: write the initial iterate (the best so far) and leave at once.
+
+    Interrupted while Numba compiles the native kernels, the worker has no
+    problem yet: one is built here with the JAX code (about a second, no
+    compiling; the initial iterate does not depend on the kernels).
+    """
     from dtamp._plan import Result
     from dtamp._solver import SolveReport
-    from dtamp._transcription import initial_guess
+    from dtamp._transcription import build_problem, initial_guess
 
     print("interrupted before the first iteration (while compiling)", file=sys.stderr)
+    if problem is None and target is not None:
+        # The worker is left as it is: the process ends below.
+        os.environ["DTAMP_NATIVE"] = "off"
+        problem = build_problem(scene)
     if problem is not None and target is not None:
         report = SolveReport(
             variables=problem.size,
@@ -490,6 +499,7 @@ def cmd_info(args: argparse.Namespace) -> int:
     scene, error = _load(args.scene)
     if error or scene is None:
         return _error(error or "no scene")
+    _announce_native_compilation(scene)
     print(_describe_scene(scene, build_problem(scene)))
     from dtamp._collision_model import describe
 
