@@ -182,11 +182,11 @@ def _run_solve(
 
     live: _LiveView | None = None
 
-    _announce_native_compilation(scene)
-
     def work() -> None:
         nonlocal live
         try:
+            # In the worker, once Ctrl-C is handled: it may come as soon as this line shows.
+            _announce_native_compilation(scene)
             state["problem"] = build_problem(scene)
             initial = None
             if warm_start is not None:
