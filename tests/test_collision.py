@@ -583,7 +583,7 @@ def test_broad_phase_keeps_every_violated_row_exact(monkeypatch):
         x = initial_guess(problem) + rng.normal(0.0, 0.3, problem.size)
         checked = 0
         for fam, (idx, params, _) in zip(problem.families, problem._data, strict=True):
-            if fam.batch_residual is None:
+            if fam.batch_residual is None or not fam.name.endswith("collision"):
                 continue
             exact = np.asarray(compiled_batch(fam.residual)(jnp.asarray(x)[idx], params))
             culled = np.asarray(jax.jit(fam.batch_residual)(jnp.asarray(x)[idx], params))

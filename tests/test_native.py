@@ -231,7 +231,10 @@ def test_first_compilation_is_announced_once(monkeypatch, tmp_path, capsys):
     cli._announce_native_compilation(scene)
     assert ("compiling the native kernels" in capsys.readouterr().err) == _config.native_kernels()
     _config.record_native_compiled("blocks")
+    _config.record_native_compiled("grasp")
     assert _config.native_compiled("blocks") and not _config.native_compiled("collisions")
+    cli._announce_native_compilation(scene)
+    assert ("compiling the native kernels" in capsys.readouterr().err) == _config.native_kernels()
     _config.record_native_compiled("collisions")
     cli._announce_native_compilation(scene)
     assert "compiling the native kernels" not in capsys.readouterr().err
@@ -379,7 +382,7 @@ def _accumulations(problem, k, penalty, grad0, hess0):
 
     def reference(x, violated):
         return _active_set_terms(
-            family.residual, "inequality", weight, family.linearize, _active_capacity(family), run, violated,
+            family.residual, "inequality", weight, jax.vmap(family.linearize), _active_capacity(family), run, violated,
             x, penalty, idx, params, grad0, hess0, target, keep,
         )  # fmt: skip
 
@@ -451,6 +454,74 @@ def test_native_linearization_equals_the_jax_linearization(monkeypatch):
     assert instances > 400
 
 
+def test_native_rotation_rates_equal_autodiff():
+    """Rodrigues' rotation, its derivatives, its rate and the rate's derivatives (the velocity
+    constraint's object term), through zero, the series' range and past its end at |r| = 1."""
+    from dtamp import _grasp_native
+    from dtamp._rotations import rotvec_to_matrix
+
+    def rate(r, rd):
+        return jax.jvp(rotvec_to_matrix, (r,), (rd,))[1]
+
+    rng = np.random.default_rng(4)
+    directions = rng.normal(size=(24, 3))
+    directions /= np.linalg.norm(directions, axis=1, keepdims=True)
+    lengths = np.array([0.0, 1e-6, 1e-3, 0.3, 0.999, 1.0, 1.001, 2.5] * 3)
+    checked = 0
+    for r, rd in zip(directions * lengths[:, None], rng.normal(size=(24, 3)), strict=True):
+        rot, d_rot, rot_rate, d_rot_rate = np.empty((3, 3)), np.empty((3, 3, 3)), np.empty((3, 3)), np.empty((3, 3, 3))
+        _grasp_native.rotation_and_rates(r, rd, np.empty(6), rot, d_rot, rot_rate, d_rot_rate, 2)
+        r_j, rd_j = jnp.asarray(r), jnp.asarray(rd)
+        np.testing.assert_allclose(rot, rotvec_to_matrix(r_j), rtol=0, atol=1e-14)
+        np.testing.assert_allclose(d_rot, np.moveaxis(jax.jacfwd(rotvec_to_matrix)(r_j), 2, 0), rtol=0, atol=1e-12)
+        np.testing.assert_allclose(rot_rate, rate(r_j, rd_j), rtol=0, atol=1e-12)
+        expected = np.moveaxis(jax.jacfwd(rate)(r_j, rd_j), 2, 0)
+        # JAX's small-angle branch (|r|^2 < 1e-8) drops the second-order terms the series keeps,
+        # and just above it its closed forms cancel (about 3e-11 at |r| = 1e-3).
+        tolerance = 1e-7 if np.dot(r, r) < 1e-8 else 1e-10 if np.dot(r, r) < 1e-4 else 1e-12
+        np.testing.assert_allclose(d_rot_rate, expected, rtol=0, atol=tolerance * max(1.0, np.abs(expected).max()))
+        checked += 1
+    assert checked == 24
+
+
+@pytest.mark.parametrize("name", ["wall", "reorient", "chain_3", "drawer"])
+def test_native_grasp_families_equal_the_jax_code(monkeypatch, name):
+    """The position and velocity constraints' values and Jacobians, native against ``vmap`` of their JAX code.
+
+    wall.yaml has two robot groups and the Kinova's prismatic base joints,
+    reorient.yaml grasp orientations (the gammas), chain_3 three robots of
+    one group, drawer.yaml a drawer handle; at the initial guess (objects at
+    rest: zero rotation vectors) and at points far from it (rotation vectors
+    on both sides of the series' range).
+    """
+    scene = dtamp.load_scene(REPO / "scenes" / "paper" / f"{name}.yaml")
+    monkeypatch.setenv("DTAMP_NATIVE", "on")
+    native = dtamp.build_problem(scene)
+    monkeypatch.setenv("DTAMP_NATIVE", "off")
+    reference = dtamp.build_problem(scene)
+    start = initial_guess(reference)
+    rng = np.random.default_rng(5)
+    compared = set()
+    for scale in (0.0, 0.3, 2.0):
+        x = jnp.asarray(start + scale * rng.normal(size=start.shape))
+        for got, want in zip(native.families, reference.families, strict=True):
+            if want.name not in ("position", "velocity"):
+                continue
+            assert got.batch_linearize is not None and got.batch_residual is not None
+            local, params = x[got.indices], jax.tree_util.tree_map(jnp.asarray, got.params)
+            value, jacobian = jax.jit(got.batch_linearize)(local, params)
+            expected_value, expected_jacobian = jax.jit(jax.vmap(want.linearize))(local, params)
+            size = max(1.0, float(np.abs(expected_jacobian).max()))
+            np.testing.assert_allclose(value, expected_value, rtol=0, atol=1e-13 * size)
+            np.testing.assert_allclose(jacobian, expected_jacobian, rtol=0, atol=1e-13 * size)
+            residual = jax.jit(got.batch_residual)(local, params)
+            np.testing.assert_allclose(residual, jax.vmap(want.residual)(local, params), rtol=0, atol=1e-13 * size)
+            compared.add((want.name, value.shape[1]))
+    assert {family for family, _ in compared} == {"position", "velocity"}
+    if name == "reorient":
+        assert any(family == "position" and rows > 9 for family, rows in compared)
+
+
 def test_native_block_sums_equal_the_jax_sums(monkeypatch):
     """Every wall.yaml family outside the active set: its blocks' J^T r and J^T J, native against XLA.
 
@@ -520,6 +591,8 @@ def test_both_codes_find_the_wall_plan(monkeypatch, tmp_path, flag):
     assert problem.kernels == ("native" if native else "jax")
     accumulated = [f.batch_accumulate is not None for f in problem.families if f.active_fraction]
     assert accumulated and all(a == native for a in accumulated)
+    grasp = [f.batch_linearize is not None for f in problem.families if f.name in ("position", "velocity")]
+    assert len(grasp) == 3 and all(g == native for g in grasp)
     result = dtamp.solve(scene, problem=problem)
     assert result.report.kernels == problem.kernels
     assert result.converged

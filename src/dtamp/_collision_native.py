@@ -77,6 +77,17 @@ def robot_table_inputs(model, fitted) -> tuple[np.ndarray, np.ndarray, np.ndarra
         model: The :class:`dtamp._robot.RobotModel`.
         fitted: Its :class:`dtamp._collision_model.CollisionModel`.
     """
+    capsules = np.concatenate(
+        [np.asarray(fitted.capsule_body, float)[:, None], fitted.capsule_a, fitted.capsule_b], axis=1
+    ).reshape(-1, 7)
+    boxes = np.concatenate(
+        [np.asarray(fitted.box_body, float)[:, None], fitted.box_rotation.reshape(-1, 9), fitted.box_center], axis=1
+    ).reshape(-1, 13)
+    return joint_rows(model), capsules, boxes
+
+
+def joint_rows(model) -> np.ndarray:
+    """[n, 39] the chain of a :class:`dtamp._robot.RobotModel` as :func:`forward` reads it (see :func:`_table_loop`)."""
     rows = []
     for origin, axis, joint_type in zip(model.joint_origins, model.joint_axes, model.joint_types, strict=True):
         axis = np.asarray(axis, dtype=float)
@@ -88,14 +99,7 @@ def robot_table_inputs(model, fitted) -> tuple[np.ndarray, np.ndarray, np.ndarra
                 [np.asarray(origin).reshape(-1), [prismatic], axis, [identity], k.reshape(-1), (k @ k).reshape(-1)]
             )
         )
-    joints = np.array(rows, dtype=float).reshape(-1, 39)
-    capsules = np.concatenate(
-        [np.asarray(fitted.capsule_body, float)[:, None], fitted.capsule_a, fitted.capsule_b], axis=1
-    ).reshape(-1, 7)
-    boxes = np.concatenate(
-        [np.asarray(fitted.box_body, float)[:, None], fitted.box_rotation.reshape(-1, 9), fitted.box_center], axis=1
-    ).reshape(-1, 13)
-    return joints, capsules, boxes
+    return np.array(rows, dtype=float).reshape(-1, 39)
 
 
 @functools.lru_cache(maxsize=1)
@@ -495,35 +499,69 @@ def hermite_weights(s, h):
 def forward(q, mount, joints, rot, pos, axes, origins, step, turn, tmp):
     """Body frames ``rot`` [n + 1, 3, 3], ``pos`` [n + 1, 3] of a chain at joints ``q`` (``RobotModel._chain``),
     and every joint's world axis and origin ([n, 3] each). ``mount``: 4x4 row-major;
-    ``joints`` as in :func:`_table_loop`; ``step``, ``turn``, ``tmp``: 3x3 scratch."""
-    for i in range(3):
-        for j in range(3):
-            rot[0, i, j] = mount[4 * i + j]
-        pos[0, i] = mount[4 * i + 3]
+    ``joints`` as in :func:`_table_loop`; ``step``, ``turn``, ``tmp``: unused (kept for the callers' scratch).
+
+    The frame is carried in scalars: array slices and copies per joint made this several times slower.
+    """
+    r00, r01, r02, p0 = mount[0], mount[1], mount[2], mount[3]
+    r10, r11, r12, p1 = mount[4], mount[5], mount[6], mount[7]
+    r20, r21, r22, p2 = mount[8], mount[9], mount[10], mount[11]
+    rot[0, 0, 0], rot[0, 0, 1], rot[0, 0, 2] = r00, r01, r02
+    rot[0, 1, 0], rot[0, 1, 1], rot[0, 1, 2] = r10, r11, r12
+    rot[0, 2, 0], rot[0, 2, 1], rot[0, 2, 2] = r20, r21, r22
+    pos[0, 0], pos[0, 1], pos[0, 2] = p0, p1, p2
     for k in range(joints.shape[0]):
-        o = joints[k]
-        for i in range(3):
-            pos[k + 1, i] = pos[k, i] + (rot[k, i, 0] * o[3] + rot[k, i, 1] * o[7] + rot[k, i, 2] * o[11])
-        if o[20] != 0.0:
-            tmp[:, :] = rot[k]
-        else:
-            for i in range(3):
-                for j in range(3):
-                    step[i, j] = o[4 * i + j]
-            _matmul3(rot[k], step, tmp)
-        for i in range(3):
-            axes[k, i] = tmp[i, 0] * o[17] + tmp[i, 1] * o[18] + tmp[i, 2] * o[19]
-            origins[k, i] = pos[k + 1, i]
-        if o[16] != 0.0:  # prismatic: slide along the world axis
-            for i in range(3):
-                pos[k + 1, i] += (tmp[i, 0] * o[17] + tmp[i, 1] * o[18] + tmp[i, 2] * o[19]) * q[k]
-            rot[k + 1] = tmp
+        o3, o7, o11 = joints[k, 3], joints[k, 7], joints[k, 11]
+        p0 += r00 * o3 + r01 * o7 + r02 * o11
+        p1 += r10 * o3 + r11 * o7 + r12 * o11
+        p2 += r20 * o3 + r21 * o7 + r22 * o11
+        if joints[k, 20] == 0.0:  # the origin turns the frame
+            a00, a01, a02 = joints[k, 0], joints[k, 1], joints[k, 2]
+            a10, a11, a12 = joints[k, 4], joints[k, 5], joints[k, 6]
+            a20, a21, a22 = joints[k, 8], joints[k, 9], joints[k, 10]
+            r00, r01, r02 = (
+                r00 * a00 + r01 * a10 + r02 * a20, r00 * a01 + r01 * a11 + r02 * a21, r00 * a02 + r01 * a12 + r02 * a22
+            )  # fmt: skip
+            r10, r11, r12 = (
+                r10 * a00 + r11 * a10 + r12 * a20, r10 * a01 + r11 * a11 + r12 * a21, r10 * a02 + r11 * a12 + r12 * a22
+            )  # fmt: skip
+            r20, r21, r22 = (
+                r20 * a00 + r21 * a10 + r22 * a20, r20 * a01 + r21 * a11 + r22 * a21, r20 * a02 + r21 * a12 + r22 * a22
+            )  # fmt: skip
+        u0, u1, u2 = joints[k, 17], joints[k, 18], joints[k, 19]
+        x0 = r00 * u0 + r01 * u1 + r02 * u2
+        x1 = r10 * u0 + r11 * u1 + r12 * u2
+        x2 = r20 * u0 + r21 * u1 + r22 * u2
+        axes[k, 0], axes[k, 1], axes[k, 2] = x0, x1, x2
+        origins[k, 0], origins[k, 1], origins[k, 2] = p0, p1, p2
+        if joints[k, 16] != 0.0:  # prismatic: slide along the world axis
+            p0 += x0 * q[k]
+            p1 += x1 * q[k]
+            p2 += x2 * q[k]
         else:  # rot @ (I + sin q K + (1 - cos q) K^2)
             sin, cos1 = math.sin(q[k]), 1.0 - math.cos(q[k])
-            for i in range(3):
-                for j in range(3):
-                    turn[i, j] = (1.0 if i == j else 0.0) + sin * o[21 + 3 * i + j] + cos1 * o[30 + 3 * i + j]
-            _matmul3(tmp, turn, rot[k + 1])
+            t00 = 1.0 + sin * joints[k, 21] + cos1 * joints[k, 30]
+            t01 = sin * joints[k, 22] + cos1 * joints[k, 31]
+            t02 = sin * joints[k, 23] + cos1 * joints[k, 32]
+            t10 = sin * joints[k, 24] + cos1 * joints[k, 33]
+            t11 = 1.0 + sin * joints[k, 25] + cos1 * joints[k, 34]
+            t12 = sin * joints[k, 26] + cos1 * joints[k, 35]
+            t20 = sin * joints[k, 27] + cos1 * joints[k, 36]
+            t21 = sin * joints[k, 28] + cos1 * joints[k, 37]
+            t22 = 1.0 + sin * joints[k, 29] + cos1 * joints[k, 38]
+            r00, r01, r02 = (
+                r00 * t00 + r01 * t10 + r02 * t20, r00 * t01 + r01 * t11 + r02 * t21, r00 * t02 + r01 * t12 + r02 * t22
+            )  # fmt: skip
+            r10, r11, r12 = (
+                r10 * t00 + r11 * t10 + r12 * t20, r10 * t01 + r11 * t11 + r12 * t21, r10 * t02 + r11 * t12 + r12 * t22
+            )  # fmt: skip
+            r20, r21, r22 = (
+                r20 * t00 + r21 * t10 + r22 * t20, r20 * t01 + r21 * t11 + r22 * t21, r20 * t02 + r21 * t12 + r22 * t22
+            )  # fmt: skip
+        rot[k + 1, 0, 0], rot[k + 1, 0, 1], rot[k + 1, 0, 2] = r00, r01, r02
+        rot[k + 1, 1, 0], rot[k + 1, 1, 1], rot[k + 1, 1, 2] = r10, r11, r12
+        rot[k + 1, 2, 0], rot[k + 1, 2, 1], rot[k + 1, 2, 2] = r20, r21, r22
+        pos[k + 1, 0], pos[k + 1, 1], pos[k + 1, 2] = p0, p1, p2
 
 
 @njit(cache=True)

@@ -120,6 +120,10 @@ class ResidualFamily:
     #: autodiff of the whole residual (a family that knows its structure,
     #: such as collisions, chains small Jacobians itself).
     linearize: Callable[[jax.Array, Any], tuple[jax.Array, jax.Array]] | None = None
+    #: Optional ``batch_linearize(locals [I, L], params) -> (values [I, m],
+    #: jacobians [I, m, L])``: ``linearize`` of all instances at once (a
+    #: native kernel), in place of ``vmap(linearize)``.
+    batch_linearize: Callable[[jax.Array, Any], tuple[jax.Array, jax.Array]] | None = None
     #: For inequality families whose instances are mostly satisfied (collision
     #: pairs far apart): differentiate only the instances with a violated row,
     #: in chunks of this fraction of all instances (usually one chunk). Exact,
@@ -543,7 +547,7 @@ class Problem:
             (
                 f.residual,
                 f.kind,
-                f.linearize or self._jacobian_mode(f),
+                f.batch_linearize or (jax.vmap(f.linearize) if f.linearize else self._jacobian_mode(f)),
                 _active_capacity(f),
                 run,
                 f.batch_residual or jax.vmap(f.residual),
@@ -647,6 +651,7 @@ class Problem:
                     fam.active_fraction,
                     fam.screen,
                     fam.batch_residual is not None,
+                    fam.batch_linearize is not None,
                     tuple((t.key, rows.shape) for t, rows in fam.shared),
                     tuple(idx.shape),
                     str(jax.tree_util.tree_structure(params)),
@@ -948,7 +953,8 @@ def _family_terms(residual, kind, weight, mode, x, penalty, idx, params):
     """Values, scaled residuals and their Jacobian for one family.
 
     ``mode``: ``"fwd"`` or ``"rev"`` (autodiff of ``residual``), or a
-    ``linearize`` callable (vmapped).
+    callable linearizing all instances at once (``batch_linearize``, or
+    ``linearize`` vmapped).
     """
 
     def with_aux(local, p):
@@ -956,7 +962,7 @@ def _family_terms(residual, kind, weight, mode, x, penalty, idx, params):
         return value, value
 
     if callable(mode):
-        value, jac = jax.vmap(mode)(take(x, idx), params)  # pyright: ignore[reportGeneralTypeIssues]
+        value, jac = mode(take(x, idx), params)  # pyright: ignore[reportGeneralTypeIssues]
     else:
         differentiate = jax.jacfwd if mode == "fwd" else jax.jacrev
         jac, value = jax.vmap(differentiate(with_aux, has_aux=True))(take(x, idx), params)

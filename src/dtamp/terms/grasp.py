@@ -11,17 +11,20 @@ block whose long axis is z).
 
 from __future__ import annotations
 
+import dataclasses
+import functools
 from typing import Any
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 
-from dtamp import _hermite
+from dtamp import _config, _hermite
 from dtamp._scene import ObjectSpec
 from dtamp._transcription import CONSTRAINT_POINTS, ResidualFamily, TranscriptionContext, register_term
 from dtamp.terms import _kinematics
 from dtamp.terms._common import (
+    ORIENTATION_LENGTH,
     Frame,
     axis_rotation,
     compose,
@@ -80,7 +83,25 @@ def grasp_in_object_np(delta: float, theta: float, obj: ObjectSpec) -> np.ndarra
 @register_term("grasp")
 def build(ctx: TranscriptionContext) -> list[ResidualFamily]:
     """Position constraints per robot group, velocity constraints per object."""
-    return [*_position_families(ctx), _velocity_family(ctx)]
+    families = [*_position_families(ctx), _velocity_family(ctx)]
+    if not _config.native_kernels():
+        return families
+    # Both families' values and Jacobians in one native call each (dtamp._grasp_native).
+    from dtamp import _grasp_native
+
+    _grasp_native.ensure_registered()
+    count = ctx.layout.orientation.shape[-1]
+    common = {"h": ctx.segment_duration, "length": ORIENTATION_LENGTH, "angles": orientation_angles(count)[:count]}
+    kernels = [functools.partial(_grasp_native.position, model=g.model, **common) for g in ctx.groups]
+    kernels.append(functools.partial(_grasp_native.velocity, models=tuple(g.model for g in ctx.groups), **common))
+    return [
+        dataclasses.replace(
+            family,
+            batch_linearize=functools.partial(kernel, linearize=True),
+            batch_residual=functools.partial(kernel, linearize=False),
+        )
+        for family, kernel in zip(families, kernels, strict=True)
+    ]
 
 
 def _position_families(ctx: TranscriptionContext) -> list[ResidualFamily]:
