@@ -231,7 +231,7 @@ def test_first_compilation_is_announced_once(monkeypatch, tmp_path, capsys):
     cli._announce_native_compilation(scene)
     assert ("compiling the native kernels" in capsys.readouterr().err) == _config.native_kernels()
     _config.record_native_compiled("blocks")
-    _config.record_native_compiled("grasp")
+    _config.record_native_compiled("kinematics")
     assert _config.native_compiled("blocks") and not _config.native_compiled("collisions")
     cli._announce_native_compilation(scene)
     assert ("compiling the native kernels" in capsys.readouterr().err) == _config.native_kernels()
@@ -457,7 +457,7 @@ def test_native_linearization_equals_the_jax_linearization(monkeypatch):
 def test_native_rotation_rates_equal_autodiff():
     """Rodrigues' rotation, its derivatives, its rate and the rate's derivatives (the velocity
     constraint's object term), through zero, the series' range and past its end at |r| = 1."""
-    from dtamp import _grasp_native
+    from dtamp import _kinematic_native
     from dtamp._rotations import rotvec_to_matrix
 
     def rate(r, rd):
@@ -470,7 +470,7 @@ def test_native_rotation_rates_equal_autodiff():
     checked = 0
     for r, rd in zip(directions * lengths[:, None], rng.normal(size=(24, 3)), strict=True):
         rot, d_rot, rot_rate, d_rot_rate = np.empty((3, 3)), np.empty((3, 3, 3)), np.empty((3, 3)), np.empty((3, 3, 3))
-        _grasp_native.rotation_and_rates(r, rd, np.empty(6), rot, d_rot, rot_rate, d_rot_rate, 2)
+        _kinematic_native.rotation_and_rates(r, rd, np.empty(6), rot, d_rot, rot_rate, d_rot_rate, 2)
         r_j, rd_j = jnp.asarray(r), jnp.asarray(rd)
         np.testing.assert_allclose(rot, rotvec_to_matrix(r_j), rtol=0, atol=1e-14)
         np.testing.assert_allclose(d_rot, np.moveaxis(jax.jacfwd(rotvec_to_matrix)(r_j), 2, 0), rtol=0, atol=1e-12)
@@ -485,8 +485,9 @@ def test_native_rotation_rates_equal_autodiff():
 
 
 @pytest.mark.parametrize("name", ["wall", "reorient", "chain_3", "drawer"])
-def test_native_grasp_families_equal_the_jax_code(monkeypatch, name):
-    """The position and velocity constraints' values and Jacobians, native against ``vmap`` of their JAX code.
+def test_native_kinematic_families_equal_the_jax_code(monkeypatch, name):
+    """The position and velocity constraints' and the end-effector velocity's values and Jacobians,
+    native against ``vmap`` of their JAX code.
 
     wall.yaml has two robot groups and the Kinova's prismatic base joints,
     reorient.yaml grasp orientations (the gammas), chain_3 three robots of
@@ -505,7 +506,7 @@ def test_native_grasp_families_equal_the_jax_code(monkeypatch, name):
     for scale in (0.0, 0.3, 2.0):
         x = jnp.asarray(start + scale * rng.normal(size=start.shape))
         for got, want in zip(native.families, reference.families, strict=True):
-            if want.name not in ("position", "velocity"):
+            if want.name not in ("position", "velocity", "ee_velocity"):
                 continue
             assert got.batch_linearize is not None and got.batch_residual is not None
             local, params = x[got.indices], jax.tree_util.tree_map(jnp.asarray, got.params)
@@ -517,7 +518,7 @@ def test_native_grasp_families_equal_the_jax_code(monkeypatch, name):
             residual = jax.jit(got.batch_residual)(local, params)
             np.testing.assert_allclose(residual, jax.vmap(want.residual)(local, params), rtol=0, atol=1e-13 * size)
             compared.add((want.name, value.shape[1]))
-    assert {family for family, _ in compared} == {"position", "velocity"}
+    assert {family for family, _ in compared} == {"position", "velocity", "ee_velocity"}
     if name == "reorient":
         assert any(family == "position" and rows > 9 for family, rows in compared)
 
@@ -591,8 +592,8 @@ def test_both_codes_find_the_wall_plan(monkeypatch, tmp_path, flag):
     assert problem.kernels == ("native" if native else "jax")
     accumulated = [f.batch_accumulate is not None for f in problem.families if f.active_fraction]
     assert accumulated and all(a == native for a in accumulated)
-    grasp = [f.batch_linearize is not None for f in problem.families if f.name in ("position", "velocity")]
-    assert len(grasp) == 3 and all(g == native for g in grasp)
+    kinematic = [f.batch_linearize is not None for f in problem.families if f.name in ("position", "velocity")]
+    assert len(kinematic) == 3 and all(g == native for g in kinematic)
     result = dtamp.solve(scene, problem=problem)
     assert result.report.kernels == problem.kernels
     assert result.converged

@@ -119,7 +119,7 @@ def _cache_probe() -> int:
 #: The modules each group of native kernels compiles (Numba caches each by its source file).
 NATIVE_GROUPS: dict[str, tuple[str, ...]] = {
     "blocks": ("_native", "_block_native"),
-    "grasp": ("_native", "_collision_native", "_grasp_native"),
+    "kinematics": ("_native", "_collision_native", "_kinematic_native"),
     "collisions": ("_native", "_collision_native", "_collision_native_jacobian"),
 }
 

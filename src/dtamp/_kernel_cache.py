@@ -56,9 +56,9 @@ def digest(structure: str) -> str:
 def _native_targets() -> list[str]:
     if not native_kernels():
         return []
-    from dtamp import _block_native, _collision_native, _grasp_native
+    from dtamp import _block_native, _collision_native, _kinematic_native
 
-    return [*_collision_native.TARGETS, *_block_native.TARGETS, *_grasp_native.TARGETS]
+    return [*_collision_native.TARGETS, *_block_native.TARGETS, *_kinematic_native.TARGETS]
 
 
 def _folder() -> Path | None:

@@ -86,14 +86,14 @@ def build(ctx: TranscriptionContext) -> list[ResidualFamily]:
     families = [*_position_families(ctx), _velocity_family(ctx)]
     if not _config.native_kernels():
         return families
-    # Both families' values and Jacobians in one native call each (dtamp._grasp_native).
-    from dtamp import _grasp_native
+    # Both families' values and Jacobians in one native call each (dtamp._kinematic_native).
+    from dtamp import _kinematic_native
 
-    _grasp_native.ensure_registered()
+    _kinematic_native.ensure_registered()
     count = ctx.layout.orientation.shape[-1]
     common = {"h": ctx.segment_duration, "length": ORIENTATION_LENGTH, "angles": orientation_angles(count)[:count]}
-    kernels = [functools.partial(_grasp_native.position, model=g.model, **common) for g in ctx.groups]
-    kernels.append(functools.partial(_grasp_native.velocity, models=tuple(g.model for g in ctx.groups), **common))
+    kernels = [functools.partial(_kinematic_native.position, model=g.model, **common) for g in ctx.groups]
+    kernels.append(functools.partial(_kinematic_native.velocity, models=tuple(g.model for g in ctx.groups), **common))
     return [
         dataclasses.replace(
             family,

@@ -7,11 +7,14 @@ sum of squares is the integral (exact for joint velocity and acceleration).
 
 from __future__ import annotations
 
+import functools
+from typing import Any
+
 import jax
 import jax.numpy as jnp
 import numpy as np
 
-from dtamp import _hermite
+from dtamp import _config, _hermite
 from dtamp._transcription import (
     QUADRATURE_POINTS,
     QUADRATURE_WEIGHTS,
@@ -76,10 +79,28 @@ def build(ctx: TranscriptionContext) -> list[ResidualFamily]:
             return p["scale"] * (jacobian @ qd), p["scale"] * d_rows
 
         common = {"indices": np.array(indices), "subjects": tuple(subjects), "times": np.array(times)}
-        for name, fn, weight, extra, linearize in (
-            ("joint_velocity", joint_velocity, weights.joint_velocity, {}, None),
-            ("joint_acceleration", joint_acceleration, weights.joint_acceleration, {}, None),
-            ("ee_velocity", ee_velocity, weights.ee_velocity, {"mount": np.array(mount_rows)}, ee_velocity_linearize),
+        # The end-effector velocity in one native call (dtamp._kinematic_native) where native kernels run.
+        native: dict[str, Any] = {}
+        if weights.ee_velocity > 0 and _config.native_kernels():
+            from dtamp import _kinematic_native
+
+            _kinematic_native.ensure_registered()
+            kernel = functools.partial(_kinematic_native.ee_velocity, model=model, h=h)
+            native = {
+                "batch_linearize": functools.partial(kernel, linearize=True),
+                "batch_residual": functools.partial(kernel, linearize=False),
+            }
+        for name, fn, weight, extra, linearize, batched in (
+            ("joint_velocity", joint_velocity, weights.joint_velocity, {}, None, {}),
+            ("joint_acceleration", joint_acceleration, weights.joint_acceleration, {}, None, {}),
+            (
+                "ee_velocity",
+                ee_velocity,
+                weights.ee_velocity,
+                {"mount": np.array(mount_rows)},
+                ee_velocity_linearize,
+                native,
+            ),
         ):
             if weight > 0:
                 families.append(
@@ -90,6 +111,7 @@ def build(ctx: TranscriptionContext) -> list[ResidualFamily]:
                         params={**params, **extra},
                         weight=weight,
                         linearize=linearize,
+                        **batched,
                         **common,
                     )
                 )

@@ -1,7 +1,9 @@
-"""Native (Numba) position (3) and velocity (4) constraints: values and Jacobians of whole families.
+"""Native (Numba) kinematic families: values and Jacobians of whole families.
 
-The same formulas as :mod:`dtamp.terms.grasp` (whose JAX code stays the
-reference these are tested against), as one loop over a family's instances,
+The position (3) and velocity (4) constraints and the end-effector velocity
+objective, with the same formulas as :mod:`dtamp.terms.grasp` and
+:mod:`dtamp.terms.motion` (whose JAX code stays the reference these are
+tested against), as one loop over a family's instances,
 called from the kernels through XLA's FFI (:mod:`dtamp._native`). In XLA
 each instance is a forward kinematics, the closed-form feature columns of
 :mod:`dtamp.terms._kinematics`, a forward-mode derivative of the grasp
@@ -39,6 +41,10 @@ takes ``local``, ``s``, ``grasp_axes``, ``mounts`` [I, 16 R] (every robot's,
 in the family's order), ``joints`` [sum n, 39] (each group's chain after the
 last), ``tails`` [G, 16], ``groups`` [G, 3] int32 (robots, joints, first
 joint row), ``angles`` and ``settings``, and returns [I, 9] and [I, 9 L].
+The target ``dtamp_ee_velocity`` takes ``local`` (a robot segment), ``s``,
+the quadrature ``scale`` [I], ``mounts`` [I, 16], ``joints``, ``tail`` and
+``settings`` [2] (segment duration, 1 to differentiate), and returns [I, 3]
+and [I, 3 L].
 """
 
 from __future__ import annotations
@@ -56,9 +62,11 @@ from dtamp._collision_native import forward, hermite_weights
 from dtamp._native import float64_matrix, float64_vector, int32_matrix, not_executing
 
 __all__ = [
+    "EE_VELOCITY_TARGET",
     "POSITION_TARGET",
     "TARGETS",
     "VELOCITY_TARGET",
+    "ee_velocity",
     "ensure_registered",
     "position",
     "rotation_and_rates",
@@ -69,8 +77,10 @@ __all__ = [
 POSITION_TARGET = "dtamp_position_constraint"
 #: The FFI target of the velocity family's values (and Jacobians).
 VELOCITY_TARGET = "dtamp_velocity_constraint"
+#: The FFI target of an end-effector velocity family's values (and Jacobians).
+EE_VELOCITY_TARGET = "dtamp_ee_velocity"
 #: Every target of this module, which the exported kernels may call.
-TARGETS = (POSITION_TARGET, VELOCITY_TARGET)
+TARGETS = (POSITION_TARGET, VELOCITY_TARGET, EE_VELOCITY_TARGET)
 
 
 @functools.lru_cache(maxsize=1)
@@ -78,7 +88,8 @@ def ensure_registered() -> None:
     """Compile (or load from Numba's cache) and register both handlers, once per process."""
     _native.register(POSITION_TARGET, _position_handler)
     _native.register(VELOCITY_TARGET, _velocity_handler)
-    _config.record_native_compiled("grasp")
+    _native.register(EE_VELOCITY_TARGET, _ee_velocity_handler)
+    _config.record_native_compiled("kinematics")
 
 
 def _chain_inputs(model) -> tuple[np.ndarray, np.ndarray]:
@@ -151,6 +162,29 @@ def velocity(local, params, models, h: float, length: float, angles: np.ndarray,
         jnp.asarray(np.array(groups, dtype=np.int32)),
         jnp.asarray(angles if len(angles) else np.zeros(1)),
         jnp.asarray(settings),
+    )
+
+
+def ee_velocity(local, params, model, h: float, linearize: bool):
+    """An end-effector velocity family's values [I, 3] (and Jacobians [I, 3, L] when ``linearize``).
+
+    Args:
+        local: [I, L] robot segments; params: the family's (``s``, ``scale``, ``mount``).
+        model: The group's :class:`dtamp._robot.RobotModel`; h: segment duration.
+    """
+    joints, tail = _chain_inputs(model)
+    instances = local.shape[0]
+    return _call(
+        EE_VELOCITY_TARGET,
+        local,
+        3,
+        linearize,
+        params["s"],
+        params["scale"],
+        params["mount"].reshape(instances, 16),
+        jnp.asarray(joints),
+        jnp.asarray(tail),
+        jnp.asarray(np.array([h, float(linearize)])),
     )
 
 
@@ -624,6 +658,66 @@ def _velocity_run(frame):
     )
 
 
+# -- the end-effector velocity objective ------------------------------------------
+
+
+@njit(cache=True)
+def _ee_velocity_loop(local, s_values, scale, mounts, joints, tail, settings, values, jacobian):
+    h, linearize = settings[0], settings[1] != 0.0
+    dof, width = joints.shape[0], local.shape[1]
+    q, qd = np.empty(dof), np.empty(dof)
+    rot, pos = np.empty((dof + 1, 3, 3)), np.empty((dof + 1, 3))
+    axes, origins = np.empty((dof, 3)), np.empty((dof, 3))
+    step, turn, tmp = np.empty((3, 3)), np.empty((3, 3)), np.empty((3, 3))
+    ee_rot, vectors = np.empty((3, 3)), np.zeros((3, 3))
+    columns, rate_jac, after = np.empty((9, dof)), np.empty((9, dof)), np.empty(9)
+    for i in range(local.shape[0]):
+        s = s_values[i]
+        w0, w1, w2, w3 = hermite_weights(s, h)
+        r0, r1, r2, r3 = (6 * s * s - 6 * s) / h, 3 * s * s - 4 * s + 1, (-6 * s * s + 6 * s) / h, 3 * s * s - 2 * s
+        row = local[i]
+        for j in range(dof):
+            q[j] = w0 * row[j] + w1 * row[dof + j] + w2 * row[2 * dof + j] + w3 * row[3 * dof + j]
+            qd[j] = r0 * row[j] + r1 * row[dof + j] + r2 * row[2 * dof + j] + r3 * row[3 * dof + j]
+        forward(q, mounts[i], joints, rot, pos, axes, origins, step, turn, tmp)
+        _end_effector(rot[dof], pos[dof], tail, ee_rot, vectors[0])
+        # Only the point's rows are used; the directions stay zero.
+        _feature_columns(axes, origins, joints, vectors, columns)
+        for c in range(3):
+            total = 0.0
+            for j in range(dof):
+                total += columns[c, j] * qd[j]
+            values[i, c] = scale[i] * total
+        if not linearize:
+            continue
+        _rate_jacobian(axes, joints, columns, qd, after, rate_jac)
+        for c in range(3):
+            out = jacobian[i, c * width : (c + 1) * width]
+            for j in range(dof):
+                dq, dqd = scale[i] * rate_jac[c, j], scale[i] * columns[c, j]
+                out[j] = w0 * dq + r0 * dqd
+                out[dof + j] = w1 * dq + r1 * dqd
+                out[2 * dof + j] = w2 * dq + r2 * dqd
+                out[3 * dof + j] = w3 * dq + r3 * dqd
+
+
+@njit(cache=True)
+def _ee_velocity_run(frame):
+    linearize = float64_vector(frame, 6, False)[1] != 0.0
+    values = float64_matrix(frame, 0, True)
+    _ee_velocity_loop(
+        float64_matrix(frame, 0, False),
+        float64_vector(frame, 1, False),
+        float64_vector(frame, 2, False),
+        float64_matrix(frame, 3, False),
+        float64_matrix(frame, 4, False),
+        float64_vector(frame, 5, False),
+        float64_vector(frame, 6, False),
+        values,
+        float64_matrix(frame, 1, True) if linearize else values,
+    )
+
+
 _SIGNATURE = types.int64(types.int64)
 
 
@@ -640,4 +734,12 @@ def _velocity_handler(frame):
     if not_executing(frame):
         return 0
     _velocity_run(frame)
+    return 0
+
+
+@cfunc(_SIGNATURE, cache=True)
+def _ee_velocity_handler(frame):
+    if not_executing(frame):
+        return 0
+    _ee_velocity_run(frame)
     return 0
