@@ -152,7 +152,7 @@ def _native_stamp(group: str) -> Path | None:
 
 
 def native_compiled(group: str) -> bool:
-    """Whether ``group``'s native kernels were compiled on this machine before (False: about 40 s to
+    """Whether ``group``'s native kernels were compiled on this machine before (False: about a minute to
     compile them all; True also when dtamp's cache is off, where nothing is recorded)."""
     stamp = _native_stamp(group)
     try:

@@ -227,7 +227,7 @@ def _rodrigues_coefficients(t, out):
     out[5] = (t * cos - 5.0 * u * sin + 8.0 * (1.0 - cos)) / (4.0 * t * t * t)
 
 
-@njit(cache=True, inline="always")
+@njit(cache=True)
 def _skew_entry(v0, v1, v2, i, j):
     """Entry (i, j) of ``[v]_x``."""
     if i == j:
@@ -293,7 +293,7 @@ def rotation_and_rates(r, rate, scratch, rot, d_rot, rot_rate, d_rot_rate, level
                 )
 
 
-@njit(cache=True, inline="always")
+@njit(cache=True)
 def _axis_turn(u, angle, a, turned, d_turned):
     """``R(u, angle) a`` (Rodrigues about the unit axis u, :func:`dtamp.terms._common.axis_rotation`) and its
     derivative in the angle, for the columns of ``a`` ([3, 3] in, both [3, 3] out)."""
@@ -314,7 +314,7 @@ def _axis_turn(u, angle, a, turned, d_turned):
 # -- robots ----------------------------------------------------------------------
 
 
-@njit(cache=True, inline="always")
+@njit(cache=True)
 def _end_effector(rot, pos, tail, ee_rot, ee_pos):
     """The end-effector frame from the last body's (``RobotModel._end_effector``)."""
     for i in range(3):
@@ -323,7 +323,7 @@ def _end_effector(rot, pos, tail, ee_rot, ee_pos):
             ee_rot[i, j] = rot[i, 0] * tail[j] + rot[i, 1] * tail[4 + j] + rot[i, 2] * tail[8 + j]
 
 
-@njit(cache=True, inline="always")
+@njit(cache=True)
 def _feature_columns(axes, origins, joints, vectors, columns):
     """Per joint, how the point ``vectors[0]`` and the directions ``vectors[1:]`` fixed to the end effector move
     (:func:`dtamp.terms._kinematics.feature_columns`): ``columns`` [9, n], rows as the features."""

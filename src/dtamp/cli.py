@@ -131,12 +131,12 @@ def _load(path: str, overrides=()):
 
 
 def _announce_native_compilation(scene) -> None:
-    """Say so before the first solve on a machine spends about 40 s compiling the native kernels."""
+    """Say so before the first solve on a machine spends about a minute compiling the native kernels."""
     from dtamp import _config
 
     groups = ["blocks", "kinematics"] + (["collisions"] if scene.collision.enabled else [])
     if _config.native_kernels() and not all(_config.native_compiled(group) for group in groups):
-        print("compiling the native kernels (once per machine, up to about 40 s)", file=sys.stderr)
+        print("compiling the native kernels (once per machine, up to about a minute)", file=sys.stderr)
 
 
 def _run_solve(
