@@ -311,6 +311,12 @@ def _axis_turn(u, angle, a, turned, d_turned):
         d_turned[2, c] = cos * x2 + sin * y2
 
 
+@njit(cache=True)
+def _rate_weights(s, h):
+    """Hermite rate weights of a segment's rows [a, va, b, vb] at ``s`` (dtamp._hermite.node_weights)."""
+    return (6 * s * s - 6 * s) / h, 3 * s * s - 4 * s + 1, (-6 * s * s + 6 * s) / h, 3 * s * s - 2 * s
+
+
 # -- robots ----------------------------------------------------------------------
 
 
@@ -514,8 +520,7 @@ def _velocity_loop(local, s_values, grasp_axes, mounts, joints, tails, groups, a
     for i in range(local.shape[0]):
         s = s_values[i]
         w0, w1, w2, w3 = hermite_weights(s, h)
-        # Rate weights: d/dt of the Hermite basis (dtamp._hermite.node_weights).
-        r0, r1, r2, r3 = (6 * s * s - 6 * s) / h, 3 * s * s - 4 * s + 1, (-6 * s * s + 6 * s) / h, 3 * s * s - 2 * s
+        r0, r1, r2, r3 = _rate_weights(s, h)
         row = local[i]
         for d in range(6):
             pose[d] = w0 * row[d] + w1 * row[d + 6] + w2 * row[d + 12] + w3 * row[d + 18]
@@ -674,7 +679,7 @@ def _ee_velocity_loop(local, s_values, scale, mounts, joints, tail, settings, va
     for i in range(local.shape[0]):
         s = s_values[i]
         w0, w1, w2, w3 = hermite_weights(s, h)
-        r0, r1, r2, r3 = (6 * s * s - 6 * s) / h, 3 * s * s - 4 * s + 1, (-6 * s * s + 6 * s) / h, 3 * s * s - 2 * s
+        r0, r1, r2, r3 = _rate_weights(s, h)
         row = local[i]
         for j in range(dof):
             q[j] = w0 * row[j] + w1 * row[dof + j] + w2 * row[2 * dof + j] + w3 * row[3 * dof + j]
