@@ -496,10 +496,10 @@ def hermite_weights(s, h):
 
 
 @njit(cache=True)
-def forward(q, mount, joints, rot, pos, axes, origins, step, turn, tmp):
+def forward(q, mount, joints, rot, pos, axes, origins):
     """Body frames ``rot`` [n + 1, 3, 3], ``pos`` [n + 1, 3] of a chain at joints ``q`` (``RobotModel._chain``),
     and every joint's world axis and origin ([n, 3] each). ``mount``: 4x4 row-major;
-    ``joints`` as in :func:`_table_loop`; ``step``, ``turn``, ``tmp``: unused (kept for the callers' scratch).
+    ``joints`` as in :func:`_table_loop`.
 
     The frame is carried in scalars: array slices and copies per joint made this several times slower.
     """
@@ -599,14 +599,13 @@ def _table_loop(local, s_values, mounts, joints, capsules, boxes, settings, out)
     q = np.empty(dof)
     rot = np.empty((dof + 1, 3, 3))
     pos = np.empty((dof + 1, 3))
-    step, turn, tmp = np.empty((3, 3)), np.empty((3, 3)), np.empty((3, 3))
     axes, origins = np.empty((dof, 3)), np.empty((dof, 3))
     for row in range(local.shape[0]):
         w0, w1, w2, w3 = hermite_weights(s_values[row], h)
         for j in range(dof):
             q[j] = w0 * local[row, j] + w1 * local[row, dof + j] + w2 * local[row, 2 * dof + j]
             q[j] += w3 * local[row, 3 * dof + j]
-        forward(q, mounts[row], joints, rot, pos, axes, origins, step, turn, tmp)
+        forward(q, mounts[row], joints, rot, pos, axes, origins)
         primitives(rot, pos, capsules, boxes, out[row])
 
 

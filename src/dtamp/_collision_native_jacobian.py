@@ -461,7 +461,6 @@ def _accumulation_loop(
     frames = max(joints_a.shape[0], joints_b.shape[0]) + 1
     rot, pos = np.empty((frames, 3, 3)), np.empty((frames, 3))
     axes, origins = np.empty((frames, 3)), np.empty((frames, 3))
-    step, turn, tmp = np.empty((3, 3)), np.empty((3, 3)), np.empty((3, 3))
     v, pair_grad, con = np.empty(24), np.empty(24), np.empty(constants.shape[1])
     row_grad = np.empty(max(1, reduced))
     normal = np.zeros((max(1, reduced), max(1, reduced)))
@@ -487,7 +486,7 @@ def _accumulation_loop(
                 _object_geometry(config, geometry, offset, geometry_jac)
                 continue
             joints, capsules, boxes = (joints_a, capsules_a, boxes_a) if kind == 0 else (joints_b, capsules_b, boxes_b)
-            forward(config, mounts[c, 16 * kind : 16 * kind + 16], joints, rot, pos, axes, origins, step, turn, tmp)
+            forward(config, mounts[c, 16 * kind : 16 * kind + 16], joints, rot, pos, axes, origins)
             primitives(rot, pos, capsules, boxes, geometry[offset:])
             _robot_jacobian(rot, pos, axes, origins, joints, capsules, boxes, geometry, offset, geometry_jac)
         factor = 1.0

@@ -85,7 +85,7 @@ TARGETS = (POSITION_TARGET, VELOCITY_TARGET, EE_VELOCITY_TARGET)
 
 @functools.lru_cache(maxsize=1)
 def ensure_registered() -> None:
-    """Compile (or load from Numba's cache) and register both handlers, once per process."""
+    """Compile (or load from Numba's cache) and register the three handlers, once per process."""
     _native.register(POSITION_TARGET, _position_handler)
     _native.register(VELOCITY_TARGET, _velocity_handler)
     _native.register(EE_VELOCITY_TARGET, _ee_velocity_handler)
@@ -393,9 +393,9 @@ def _position_loop(local, s_values, mounts, grasp_axes, joints, tail, angles, se
     q, pose = np.empty(dof), np.empty(6)
     rot, pos = np.empty((dof + 1, 3, 3)), np.empty((dof + 1, 3))
     axes, origins = np.empty((dof, 3)), np.empty((dof, 3))
-    step, turn, tmp = np.empty((3, 3)), np.empty((3, 3)), np.empty((3, 3))
     ee_rot, ee_pos, vectors = np.empty((3, 3)), np.empty(3), np.empty((3, 3))
-    features, columns = np.empty(9), np.empty((9, dof))
+    columns = np.empty((9, dof))
+    features = vectors.reshape(9)  # the point and the two scaled axes, as pose_features orders them
     scratch, obj, d_obj = np.empty(6), np.empty((3, 3)), np.empty((3, 3, 3))
     unused, unused3 = np.empty((3, 3)), np.empty((3, 3, 3))
     frame, turned, d_turned = np.empty((3, 3)), np.empty((3, 3)), np.empty((3, 3))
@@ -408,13 +408,10 @@ def _position_loop(local, s_values, mounts, grasp_axes, joints, tail, angles, se
         for d in range(6):
             o = 4 * dof + d
             pose[d] = w0 * row[o] + w1 * row[o + 6] + w2 * row[o + 12] + w3 * row[o + 18]
-        forward(q, mounts[i], joints, rot, pos, axes, origins, step, turn, tmp)
+        forward(q, mounts[i], joints, rot, pos, axes, origins)
         _end_effector(rot[dof], pos[dof], tail, ee_rot, ee_pos)
         for c in range(3):
             vectors[0, c], vectors[1, c], vectors[2, c] = ee_pos[c], length * ee_rot[c, 0], length * ee_rot[c, 2]
-        for v in range(3):
-            for c in range(3):
-                features[3 * v + c] = vectors[v, c]
         if linearize:
             _feature_columns(axes, origins, joints, vectors, columns)
         rotation_and_rates(pose[3:], pose[3:], scratch, obj, d_obj, unused, unused3, 1 if linearize else 0)
@@ -508,14 +505,13 @@ def _velocity_loop(local, s_values, grasp_axes, mounts, joints, tails, groups, a
     q, qd, pose, pose_rate = np.empty(most), np.empty(most), np.empty(6), np.empty(6)
     rot, pos = np.empty((most + 1, 3, 3)), np.empty((most + 1, 3))
     axes, origins = np.empty((most, 3)), np.empty((most, 3))
-    step, turn, tmp = np.empty((3, 3)), np.empty((3, 3)), np.empty((3, 3))
     ee_rot, ee_pos, vectors = np.empty((3, 3)), np.empty(3), np.empty((3, 3))
     columns, rate_jac, after = np.empty((9, most)), np.empty((9, most)), np.empty(9)
     scratch, obj, d_obj = np.empty(6), np.empty((3, 3)), np.empty((3, 3, 3))
     obj_rate, d_obj_rate = np.empty((3, 3)), np.empty((3, 3, 3))
     frame, turned, d_turned = np.empty((3, 3)), np.empty((3, 3)), np.empty((3, 3))
     grasped_rot, d_vectors = np.empty((3, 3)), np.empty((3, 3, 2))  # d/d(delta, theta) of the vectors
-    rate, mixed, d_offsets = np.empty(9), np.empty(9), np.empty((9, 2))
+    mixed, d_offsets = np.empty(9), np.empty((9, 2))
     d_q, d_qd, rates = np.empty((9, most)), np.empty((9, most)), np.empty((max(orientations, 1), 9))
     for i in range(local.shape[0]):
         s = s_values[i]
@@ -557,9 +553,7 @@ def _velocity_loop(local, s_values, grasp_axes, mounts, joints, tails, groups, a
                     q[j] += w2 * row[offset + 2 * dof + j] + w3 * row[offset + 3 * dof + j]
                     qd[j] = r0 * row[offset + j] + r1 * row[offset + dof + j]
                     qd[j] += r2 * row[offset + 2 * dof + j] + r3 * row[offset + 3 * dof + j]
-                forward(
-                    q[:dof], mounts[i, 16 * robot : 16 * robot + 16], chain, rot, pos, axes, origins, step, turn, tmp
-                )
+                forward(q[:dof], mounts[i, 16 * robot : 16 * robot + 16], chain, rot, pos, axes, origins)
                 _end_effector(rot[dof], pos[dof], tail, ee_rot, ee_pos)
                 spin0 = spin1 = spin2 = 0.0
                 for j in range(dof):
@@ -593,7 +587,6 @@ def _velocity_loop(local, s_values, grasp_axes, mounts, joints, tails, groups, a
                         total = 0.0
                         for j in range(dof):
                             total += columns[m, j] * qd[j]
-                        rate[m] = total
                         rates[k, m] = total
                         mixed[m] += share * total
                     if not linearize:
@@ -673,7 +666,6 @@ def _ee_velocity_loop(local, s_values, scale, mounts, joints, tail, settings, va
     q, qd = np.empty(dof), np.empty(dof)
     rot, pos = np.empty((dof + 1, 3, 3)), np.empty((dof + 1, 3))
     axes, origins = np.empty((dof, 3)), np.empty((dof, 3))
-    step, turn, tmp = np.empty((3, 3)), np.empty((3, 3)), np.empty((3, 3))
     ee_rot, vectors = np.empty((3, 3)), np.zeros((3, 3))
     columns, rate_jac, after = np.empty((9, dof)), np.empty((9, dof)), np.empty(9)
     for i in range(local.shape[0]):
@@ -684,7 +676,7 @@ def _ee_velocity_loop(local, s_values, scale, mounts, joints, tail, settings, va
         for j in range(dof):
             q[j] = w0 * row[j] + w1 * row[dof + j] + w2 * row[2 * dof + j] + w3 * row[3 * dof + j]
             qd[j] = r0 * row[j] + r1 * row[dof + j] + r2 * row[2 * dof + j] + r3 * row[3 * dof + j]
-        forward(q, mounts[i], joints, rot, pos, axes, origins, step, turn, tmp)
+        forward(q, mounts[i], joints, rot, pos, axes, origins)
         _end_effector(rot[dof], pos[dof], tail, ee_rot, vectors[0])
         # Only the point's rows are used; the directions stay zero.
         _feature_columns(axes, origins, joints, vectors, columns)
